@@ -2,8 +2,11 @@
 
 :func:`collect_rollouts` runs a TorchRL ``Collector`` (one worker) or ``MultiSyncCollector``
 (several; each worker holds its own env, transforms and policy copy, so the policy's LLMD
-features reach the transforms) over a task suite with the LLMD, ACC and FAIL transforms, and
-writes every complete episode as it arrives to ``episodes/ep_XXXXXX.safetensors`` (atomic
+features reach the transforms) over a task suite with the LLMD, ACC and FAIL transforms, or,
+with ``backend="ray"``, TorchRL's ``RayCollector`` (one remote ``Collector`` per worker, on a
+local Ray instance or an existing cluster; see ``docs/distributed.md``). Both backends give
+every worker the same env maker and seed schedule, so they collect the same episodes. The
+driver writes every complete episode as it arrives to ``episodes/ep_XXXXXX.safetensors`` (atomic
 rename) with its metadata: per-step scores, alarms, chunks and end-effector positions,
 observations (for replay scoring), the success label at the horizon, the seed, the suite and
 versions. Episode ``i`` of a collection always has the same seed, whatever the number of
@@ -14,6 +17,7 @@ finished is lost or duplicated.
 from __future__ import annotations
 
 import functools
+import importlib.util
 import json
 import logging
 import os
@@ -27,9 +31,19 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-__all__ = ["CollectConfig", "Episode", "collect_rollouts", "episode_seed", "load_rollouts"]
+__all__ = [
+    "BACKENDS",
+    "CollectConfig",
+    "Episode",
+    "collect_rollouts",
+    "episode_seed",
+    "load_rollouts",
+]
 
 logger = logging.getLogger(__name__)
+
+BACKENDS = ("process", "ray")
+RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
 
 STEP_KEYS = {
     "observation": "observation",
@@ -71,11 +85,23 @@ class CollectConfig:
     """Calibrated thresholds: adds FAIL's alarms to every step."""
     v_min: float = 1e-3
     ema: float = 0.9
+    backend: str = "process"
+    """Where the workers run: process (local subprocesses) or ray (Ray actors, local or a
+    cluster; needs `pip install -e '.[distributed]'`)."""
+    ray_address: str | None = None
+    """With --backend ray: address of a running Ray cluster (e.g. 10.0.0.1:6379 or auto);
+    None starts a local Ray instance with --workers CPUs."""
 
     def __post_init__(self) -> None:
         if self.episodes < 1 or self.workers < 1:
             raise ValueError(
                 f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}"
+            )
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ValueError(
+                f"ray_address={self.ray_address!r} needs backend='ray', got {self.backend!r}"
             )
         if self.noise not in ("fixed", "parallel"):
             raise ValueError(
@@ -110,13 +136,66 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     env = ManiSkillEnv(
         c["task"], c["suite"], chunk=ChunkConfig(c["H"], c["R"]), seed_schedule=schedule
     )
-    stats = LLMDStatistics.load(c["stats"], expected_fingerprint=c["fingerprint"])
+    # The Ray backend ships the loaded statistics and thresholds (cluster nodes need not share
+    # a file system with the driver); the process backend passes their paths.
+    stats = c["stats"]
+    if isinstance(stats, LLMDStatistics):
+        stats.check_compatible(fingerprint=c["fingerprint"])
+    else:
+        stats = LLMDStatistics.load(stats, expected_fingerprint=c["fingerprint"])
     transforms = [LLMDScore(stats), ACCScore(executed=c["R"], v_min=c["v_min"], alpha=c["ema"])]
-    if c["thresholds"]:
-        transforms.append(
-            FailureMonitor(ThresholdSet.load(c["thresholds"], require=["llmd", "acc"]))
-        )
+    thresholds = c["thresholds"]
+    if thresholds:
+        if not isinstance(thresholds, ThresholdSet):
+            thresholds = ThresholdSet.load(thresholds, require=["llmd", "acc"])
+        transforms.append(FailureMonitor(thresholds))
     return TransformedEnv(env, Compose(*transforms))
+
+
+def _ray_collector(
+    makers: list[functools.partial],
+    actor: Any,
+    queries: int,
+    total: int,
+    address: str | None,
+) -> Any:
+    """TorchRL's ``RayCollector``: one remote ``Collector`` per env maker, stepped in sync.
+
+    ``sync=True`` makes every worker collect exactly one episode (``queries`` frames) per
+    batch, like ``MultiSyncCollector``, so each worker uses up its own seed schedule and no
+    more (an async collector lets fast workers run ahead, past their schedule).
+    """
+    if importlib.util.find_spec("ray") is None:
+        raise ImportError(
+            f"backend='ray' needs Ray, which is not installed: {RAY_INSTALL_HINT} (or pip "
+            "install 'ray[default]>=2.9')"
+        )
+    from torchrl.collectors import Collector
+    from torchrl.collectors.distributed import RayCollector
+
+    w = len(makers)
+    if address is None:
+        init: dict[str, Any] = {"num_cpus": w, "include_dashboard": False}
+    else:
+        init = {"address": address}
+    logger.info(
+        "Ray backend: %d workers on %s", w, "a local Ray instance" if address is None else address
+    )
+    collector = RayCollector(
+        makers,
+        actor,
+        collector_class=Collector,
+        collector_kwargs={"auto_register_policy_transforms": False},
+        frames_per_batch=w * queries,
+        total_frames=total,
+        sync=True,
+        ray_init_config=init,
+        remote_configs={"num_cpus": 1},
+    )
+    # Every actor got a pickled copy of the policy; one explicit sync through TorchRL's weight
+    # scheme makes it the driver's weights by construction (and is what RayCollector expects).
+    collector.update_policy_weights_(actor)
+    return collector
 
 
 def _done_indices(out: Path) -> set[int]:
@@ -177,7 +256,7 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     slots = todo + [next(extra) for _ in range(w * per_worker - len(todo))]
     assignment = [slots[k::w] for k in range(w)]
     seed_to_index = {episode_seed(cfg.seed, i): i for i in slots}
-    env_cfg = {
+    env_cfg: dict[str, Any] = {
         "task": spec.name,
         "suite": cfg.suite,
         "H": c.chunk_length,
@@ -188,17 +267,29 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
         "v_min": cfg.v_min,
         "ema": cfg.ema,
     }
+    if cfg.backend == "ray":
+        from vlafail_rl.calibration import ThresholdSet
+        from vlafail_rl.detectors import LLMDStatistics
+
+        env_cfg["stats"] = LLMDStatistics.load(cfg.stats, expected_fingerprint=meta["fingerprint"])
+        if cfg.thresholds is not None:
+            env_cfg["thresholds"] = ThresholdSet.load(cfg.thresholds, require=["llmd", "acc"])
     makers = [
         functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])
         for a in assignment
     ]
     actor = FlowPolicyActor(policy, noise=cfg.noise)
     total = w * per_worker * queries
-    if w == 1:
-        collector = Collector(makers[0], actor, frames_per_batch=queries, total_frames=total)
+    quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
+    if cfg.backend == "ray":
+        collector = _ray_collector(makers, actor, queries, total, cfg.ray_address)
+    elif w == 1:
+        collector = Collector(
+            makers[0], actor, frames_per_batch=queries, total_frames=total, **quiet
+        )
     else:
         collector = MultiSyncCollector(
-            makers, actor, frames_per_batch=w * queries, total_frames=total
+            makers, actor, frames_per_batch=w * queries, total_frames=total, **quiet
         )
     bar = tqdm(
         total=len(todo), desc=f"collect {spec.name}/{cfg.suite}", unit="ep", disable=not progress
