@@ -174,10 +174,14 @@ def _ray_collector(
     from torchrl.collectors.distributed import RayCollector
 
     w = len(makers)
+    # Ray prefixes every line a worker prints with the actor's repr (here the whole collector,
+    # many lines long): keep the workers' output in Ray's own logs (/tmp/ray/session_latest/
+    # logs) unless this logger is at DEBUG. Worker errors still reach the driver as exceptions.
+    init: dict[str, Any] = {"log_to_driver": logger.isEnabledFor(logging.DEBUG)}
     if address is None:
-        init: dict[str, Any] = {"num_cpus": w, "include_dashboard": False}
+        init.update(num_cpus=w, include_dashboard=False)
     else:
-        init = {"address": address}
+        init["address"] = address
     logger.info(
         "Ray backend: %d workers on %s", w, "a local Ray instance" if address is None else address
     )
