@@ -41,8 +41,10 @@ test: setup
 test-fast: setup
 	$(PY) -m pytest -m "not slow"
 
+# The pipeline's quick preset on PickCube: demos -> fine-tune -> fit LLMD -> calibrate ->
+# scored collection over ID + OOD suites -> replayed baselines -> report (cached stages).
 demo: setup
-	$(VENV)/bin/vlafail synthetic-demo
+	$(VENV)/bin/vlafail pipeline quick
 
 lint: setup
 	$(VENV)/bin/ruff check .

@@ -116,3 +116,21 @@ def test_bad_observation_and_noise_mode():
         p.predict_action_chunk(torch.randn(2, 5))
     with pytest.raises(ValueError, match="noise must be one of"):
         p.predict_action_chunk(torch.randn(2, 6), noise="zero")
+
+
+def test_with_noise_seed_changes_only_a0_star():
+    p = tiny()
+    before = p.fixed_noise.clone()
+    q = p.with_noise_seed(7)
+    assert q.config.noise_seed == 7 and torch.equal(p.fixed_noise, before)
+    c = p.config
+    expected = torch.randn(c.chunk_length, c.action_dim, generator=torch.Generator().manual_seed(7))
+    assert torch.equal(q.fixed_noise, expected)
+    # the same as a policy built with noise_seed=7 carrying p's weights
+    r = ChunkedFlowPolicy(FlowPolicyConfig(**{**c.to_dict(), "noise_seed": 7}), p.normalizer)
+    r.load_state_dict({k: v for k, v in p.state_dict().items() if k != "fixed_noise"}, strict=False)
+    r.eval()
+    obs = torch.randn(5, c.obs_dim)
+    torch.testing.assert_close(q.last_layer_features(obs), r.last_layer_features(obs))
+    assert not torch.allclose(q.last_layer_features(obs), p.last_layer_features(obs))
+    assert p.with_noise_seed(c.noise_seed).fixed_noise.equal(p.fixed_noise)

@@ -1,7 +1,7 @@
 """The ``vlafail`` command: one subcommand per stage of the workflow.
 
 Subcommands are dataclasses parsed by tyro (readable ``--help``, no configs that execute
-code). Later stages (demos, train, fit-llmd, collect, calibrate, score, pipeline) join here.
+code).
 """
 
 from __future__ import annotations
@@ -13,8 +13,9 @@ from typing import Annotated
 import tyro
 
 from vlafail_rl import __version__
-from vlafail_rl.cli import collect, demos, evaluate, suites, synthetic_demo, train
+from vlafail_rl.cli import collect, demos, evaluate, pipeline, suites, synthetic_demo, train
 from vlafail_rl.cli.common import setup_logging
+from vlafail_rl.pipeline import PipelineConfig
 
 Command = (
     Annotated[
@@ -36,6 +37,7 @@ Command = (
         evaluate.Evaluate,
         tyro.conf.subcommand("evaluate", description=evaluate.Evaluate.__doc__),
     ]
+    | pipeline.PipelineCommand
 )
 
 _RUNNERS = {
@@ -48,6 +50,7 @@ _RUNNERS = {
     collect.Calibrate: collect.main_calibrate,
     collect.Score: collect.main_score,
     evaluate.Evaluate: evaluate.main,
+    PipelineConfig: pipeline.main,
 }
 
 

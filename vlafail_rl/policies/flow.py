@@ -343,6 +343,31 @@ class ChunkedFlowPolicy(nn.Module):
         t = torch.zeros(b, device=obs.device)
         return self._features(self._context(obs, pixels), self.fixed_noise.expand(b, -1, -1), t)
 
+    def with_noise_seed(self, noise_seed: int) -> ChunkedFlowPolicy:
+        """A copy of this policy whose fixed prior noise ``a0*`` is drawn from ``noise_seed``.
+
+        The weights are shared in value (copied); only ``a0*`` and ``config.noise_seed``
+        change. Used to repeat LLMD over several ``a0*`` on the same rollouts.
+
+        Example:
+            >>> from vlafail_rl.policies import Normalizer
+            >>> cfg = FlowPolicyConfig(obs_dim=3, action_dim=2, width=16, heads=2,
+            ...     chunk_length=4, executed=2)
+            >>> p = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(8, 3), torch.randn(8, 2)))
+            >>> q = p.with_noise_seed(5)
+            >>> q.config.noise_seed, bool((q.fixed_noise == p.fixed_noise).all())
+            (5, False)
+        """
+        import copy
+        from dataclasses import replace
+
+        other = copy.deepcopy(self)
+        other.config = replace(self.config, noise_seed=int(noise_seed))
+        gen = torch.Generator().manual_seed(int(noise_seed))
+        noise = torch.randn(self.config.chunk_length, self.config.action_dim, generator=gen)
+        other.fixed_noise.copy_(noise.to(self.fixed_noise))
+        return other
+
     @torch.no_grad()
     def sample_chunks(
         self,

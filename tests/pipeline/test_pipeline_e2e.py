@@ -1,0 +1,161 @@
+"""The pipeline end to end on a tiny real setting (real demos, training, simulator, collectors),
+its cache (a second run recomputes nothing; a changed input reruns only what depends on it),
+and the benchmark script that publishes the report."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vlafail_rl.calibration import ThresholdSet, calibrate
+from vlafail_rl.data.rollouts import load_rollouts
+from vlafail_rl.pipeline import PipelineConfig, run_pipeline
+from vlafail_rl.pipeline.stages import load_scores
+from vlafail_rl.training import PolicyArch
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[2]
+
+# Small enough for CI, trained enough that the policy sometimes succeeds (so calibration has
+# successful episodes and the test set holds both classes).
+TINY = dict(
+    tasks=("PickCube",),
+    demos=10,
+    train_steps=600,
+    batch_size=64,
+    arch=PolicyArch(width=64, depth=2),
+    train_eval_episodes=2,
+    calibration_rollouts=8,
+    calibration_sizes=(2, 5),
+    test_episodes=4,
+    suites=("id", "heavy"),
+    samples=4,
+    seeds=2,
+    overlaps=(2,),
+    wandb_mode="offline",
+)
+
+
+def _files(root: Path) -> dict[str, int]:
+    return {
+        str(p.relative_to(root)): p.stat().st_mtime_ns
+        for p in root.rglob("*")
+        if p.is_file() and "wandb" not in p.parts
+    }
+
+
+@pytest.fixture(scope="module")
+def first(tmp_path_factory):
+    cfg = PipelineConfig(run_dir=tmp_path_factory.mktemp("pipeline") / "run", **TINY)
+    return cfg, run_pipeline(cfg)
+
+
+def test_every_stage_runs_and_the_report_holds_real_results(first):
+    _, result = first
+    assert result["events"] and all(ev == "ran" for _, ev in result["events"])
+    names = [n for n, _ in result["events"]]
+    for stage in (
+        "demos",
+        "train",
+        "llmd",
+        "rollouts-calibration",
+        "thresholds",
+        "rollouts-test-id",
+        "rollouts-test-heavy",
+        "scores-seed0",
+        "scores-seed1",
+        "evaluate",
+    ):
+        assert f"PickCube/{stage}" in names
+    md = Path(result["report"]["markdown"]).read_text()
+    for heading in ("Table 1 analogue", "Threshold-dependent", "Ablations", "Test rollouts"):
+        assert heading in md
+    html = Path(result["report"]["html"]).read_text()
+    assert html.count("data:image/png;base64,") == 2  # curves and traces, inlined
+    figs = Path(result["report"]["markdown"]).parent / "figures"
+    for name in ("PickCube_curves.png", "PickCube_traces.png"):
+        assert (figs / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    doc = json.loads(Path(result["runs"][0]["metrics"]["path"]).read_text())
+    assert doc["num_test"] == 8 and len(doc["seeds"]) == 2
+    assert list(doc["summary"]) == ["ace", "diff", "stac", "acc", "llmd", "fail"]
+    assert {"llmd_global", "acc_novnorm", "acc_O2"} <= set(doc["ablations"])
+    assert result["wandb_sync"].startswith("wandb sync ")
+    assert Path(result["wandb_sync"].split(" ", 2)[2]).is_dir()
+
+
+def test_scores_are_the_live_ones_and_seeds_change_only_seeded_detectors(first):
+    cfg, result = first
+    run = result["runs"][0]
+    s0 = load_scores(run["scores"][0]["path"])
+    s1 = load_scores(run["scores"][1]["path"])
+    live = [e for t in run["tests"] for e in load_rollouts(t["path"])]
+    assert [(m["suite"], m["index"]) for m in s0.test_meta] == [
+        (e.meta["suite"], e.index) for e in live
+    ]
+    for k, e in enumerate(live):
+        np.testing.assert_array_equal(s0.test["llmd"][k], e.steps["llmd"].reshape(-1).double())
+        np.testing.assert_array_equal(s0.test["acc"][k], s1.test["acc"][k])  # ACC: no seed
+    assert not np.allclose(np.concatenate(s0.test["llmd"]), np.concatenate(s1.test["llmd"]))
+    assert not np.allclose(np.concatenate(s0.test["diff"]), np.concatenate(s1.test["diff"]))
+    # the online thresholds are the conformal band of the successful calibration episodes
+    calib = [
+        e
+        for e in load_rollouts(Path(run["tests"][0]["path"]).parent / "rollouts-calibration")
+        if e.success
+    ]
+    assert calib, "the tiny policy never succeeded; TINY needs more training"
+    ts = ThresholdSet.load(run["thresholds"]["path"])
+    want = calibrate(
+        {k: [e.steps[k].reshape(-1) for e in calib[:5]] for k in ("llmd", "acc")}, cfg.alpha
+    )
+    assert ts["llmd"] == want["llmd"] and ts["acc"] == want["acc"]
+    assert len(s0.calibration["llmd"]) == min(5, len(calib))
+
+
+def test_second_run_recomputes_nothing(first):
+    cfg, _ = first
+    before = _files(cfg.run_dir)
+    again = run_pipeline(cfg)
+    assert again["events"] and all(ev == "skipped" for _, ev in again["events"])
+    after = _files(cfg.run_dir)
+    changed = sorted(k for k in before if after.get(k) != before[k])
+    assert changed == []
+
+
+def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
+    cfg, _ = first
+    result = run_pipeline(replace(cfg, samples=3))
+    ran = {n.split("/")[-1] for n, ev in result["events"] if ev == "ran"}
+    assert ran == {"scores-seed0", "scores-seed1", "evaluate", "report"}
+    back = run_pipeline(cfg)  # the original inputs again: recomputed, cache keys restored
+    assert {n.split("/")[-1] for n, ev in back["events"] if ev == "ran"} == ran
+
+
+def test_benchmark_script_publishes_the_cached_report(first, tmp_path):
+    cfg, _ = first
+    spec = importlib.util.spec_from_file_location(
+        "run_benchmark", ROOT / "scripts" / "run_benchmark.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    docs = tmp_path / "docs" / "results.md"
+    args = ["--pipeline.run-dir", str(cfg.run_dir), "--no-overhead", "--docs", str(docs)]
+    for key, value in TINY.items():
+        flag = "--pipeline." + key.replace("_", "-")
+        if key == "arch":
+            args += ["--pipeline.arch.width", "64", "--pipeline.arch.depth", "2"]
+        elif isinstance(value, tuple):
+            args += [flag, *map(str, value)]
+        else:
+            args += [flag, str(value)]
+    out = module.main(args)
+    assert all(ev == "skipped" for _, ev in out["events"])
+    text = docs.read_text()
+    assert text.startswith("<!-- generated by scripts/run_benchmark.py")
+    assert "](results/figures/PickCube_curves.png)" in text
+    assert (tmp_path / "docs" / "results" / "figures" / "PickCube_curves.png").is_file()

@@ -1,0 +1,36 @@
+"""``vlafail pipeline <preset>``: the whole fine-tune-then-fit-then-evaluate run.
+
+Presets: ``quick`` (``make demo``: PickCube in minutes), ``default`` (paper-style settings,
+one task), ``full`` (the six-task benchmark of docs/results.md). Any field can be overridden,
+e.g. ``vlafail pipeline quick --tasks PushCube --seeds 3``.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+import tyro
+
+from vlafail_rl.pipeline import PRESETS, PipelineConfig, run_pipeline
+
+PipelineCommand = Annotated[
+    tyro.extras.subcommand_type_from_defaults(PRESETS, prefix_names=False),
+    tyro.conf.subcommand("pipeline", description=__doc__.split("\n")[0].split(": ", 1)[1]),
+]
+
+
+def main(cmd: PipelineConfig) -> None:
+    from vlafail_rl.report.tables import main_tables
+
+    result = run_pipeline(cmd)
+    import json
+    from pathlib import Path
+
+    docs = [json.loads(Path(r["metrics"]["path"]).read_text()) for r in result["runs"]]
+    for table in main_tables(docs):
+        print(table.to_markdown() + "\n")
+    ran = [name for name, ev in result["events"] if ev == "ran"]
+    print(f"Stages run: {len(ran)} of {len(result['events'])} (the rest were cached).")
+    print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")
+    if result["wandb_sync"]:
+        print(f"W&B (offline): {result['wandb_sync']}")

@@ -1,0 +1,88 @@
+"""``run_pipeline``: every task's stages, then the report and the W&B dashboard."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+from vlafail_rl.cli.common import json_dumps
+from vlafail_rl.pipeline.cache import StageCache
+from vlafail_rl.pipeline.config import PipelineConfig
+from vlafail_rl.pipeline.stages import run_task
+
+__all__ = ["run_pipeline"]
+
+logger = logging.getLogger(__name__)
+
+
+def _overhead_section(path: Path) -> tuple[str, list[Any]] | None:
+    """The overhead benchmark's table and plot, if ``benchmarks.bench_overhead`` wrote them."""
+    if not path.is_file():
+        return None
+    doc = json.loads(path.read_text())
+    items: list[Any] = [
+        "Per-query wall time as a ratio to raw sampling, measured side by side in one run "
+        f"({doc.get('torch_threads', '?')} torch threads).",
+        doc.get("markdown", ""),
+    ]
+    png = path.with_suffix(".png")
+    if png.is_file():
+        items.append(("Per-query cost relative to raw sampling (log scale)", png))
+    return ("Per-query overhead (benchmarks/bench_overhead.py)", items)
+
+
+def run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
+    """Runs the pipeline (cached stages are skipped); returns paths and every stage's event.
+
+    Returns:
+        ``{"runs": per-task results, "report": {"markdown", "html", "metrics"},
+        "events": [(stage, "ran" | "skipped"), ...], "wandb_sync": command or None}``.
+    """
+    cfg.run_dir.mkdir(parents=True, exist_ok=True)
+    config_text = json_dumps(cfg.to_dict()) + "\n"
+    config_path = cfg.run_dir / "config.json"
+    if not config_path.is_file() or config_path.read_text() != config_text:
+        config_path.write_text(config_text)
+    runs = []
+    events: list[tuple[str, str]] = []
+    for task in cfg.tasks:
+        logger.info("task %s", task)
+        result = run_task(cfg, task)
+        runs.append(result)
+        events += [(f"{task}/{name}", ev) for name, ev in result["events"]]
+    cache = StageCache(cfg.run_dir)
+    overhead = cfg.run_dir / "overhead.json"
+    inputs = {
+        "metrics": [r["metrics"]["digest"] for r in runs],
+        "scores": [r["scores"][0]["digest"] for r in runs],
+        "figures": cfg.figures,
+        "alpha": cfg.alpha,
+        "overhead": overhead.read_text() if overhead.is_file() else None,
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        from vlafail_rl.report.build import build_report
+
+        extra = [s for s in [_overhead_section(overhead)] if s is not None]
+        paths = build_report(d, runs, cfg.to_dict(), cfg.figures, extra)
+        return {k: str(v) for k, v in paths.items()}
+
+    report = cache.run("report", inputs, make)
+    events += cache.events
+    sync = None
+    if cache.events[-1][1] == "ran" and cfg.wandb_mode != "disabled":
+        from vlafail_rl.report.dashboard import log_to_wandb
+
+        sync = log_to_wandb(
+            cfg.run_dir,
+            cfg.to_dict(),
+            runs,
+            {k: Path(v) for k, v in report.items()},
+            cfg.wandb_mode,
+        )
+        (cfg.run_dir / "wandb_sync.txt").write_text((sync or "") + "\n")
+    elif (cfg.run_dir / "wandb_sync.txt").is_file():
+        sync = (cfg.run_dir / "wandb_sync.txt").read_text().strip() or None
+    return {"runs": runs, "report": report, "events": events, "wandb_sync": sync}

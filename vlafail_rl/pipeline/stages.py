@@ -1,0 +1,426 @@
+"""The per-task stages of the pipeline, each cached by :class:`StageCache`.
+
+demos -> train -> llmd (one fit per ``a0*`` seed, plus the global ablation) -> calibration
+rollouts -> thresholds -> test rollouts per suite (collected live with LLMD, ACC and FAIL)
+-> scores per seed (LLMD under each ``a0*`` and the baselines, replayed on the stored
+rollouts; ACC ablations) -> evaluate.
+
+Seed ``s`` of the seed-dependent stages uses ``a0*`` drawn from ``noise_seed + s`` (seed 0 is
+the checkpoint's own ``a0*``, the one the policy sampled from during collection, so its LLMD
+scores are the live ones) and baseline sampling seeded by ``s``. ACC has no randomness: it is
+identical across seeds.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm.auto import tqdm
+
+from vlafail_rl.pipeline.cache import StageCache, file_digest
+from vlafail_rl.pipeline.config import PipelineConfig
+
+__all__ = ["TaskScores", "load_scores", "run_task"]
+
+logger = logging.getLogger(__name__)
+
+
+def _collection_digest(path: Path) -> str:
+    from vlafail_rl.pipeline.cache import digest
+
+    files = sorted((path / "episodes").glob("ep_*.safetensors"))
+    return digest([(f.name, f.stat().st_size, file_digest(f)) for f in files])
+
+
+def _suites(cfg: PipelineConfig, task: str) -> list[str]:
+    from vlafail_rl.envs import list_suites
+
+    return list(cfg.suites) if cfg.suites else list_suites(task)
+
+
+def _suite_seed(base: int, suite: str) -> int:
+    """The base rollout seed of a test suite: stable whatever other suites are run."""
+    from vlafail_rl.pipeline.cache import digest
+
+    return 1000 * base + 100 + int(digest(suite), 16) % 100_000
+
+
+def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str, Any]:
+    from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
+
+    if cfg.demo_root is not None:
+        path = Path(cfg.demo_root) / task
+        _, doc = load_dataset(path)
+        if doc["num_episodes"] < cfg.demos:
+            raise ValueError(
+                f"{path} holds {doc['num_episodes']} demos, fewer than demos={cfg.demos}"
+            )
+        inputs = {"external": str(path), "dataset": file_digest(path / "dataset.json")}
+        return cache.run("demos", inputs, lambda d: {"path": str(path), **inputs})
+
+    def make(d: Path) -> dict[str, Any]:
+        out = generate_demos(
+            DemoConfig(task=task, num=cfg.demos, out_dir=d / "dataset", workers=cfg.demo_workers)
+        )
+        return {"path": str(out), "dataset": file_digest(out / "dataset.json")}
+
+    return cache.run("demos", {"task": task, "num": cfg.demos}, make)
+
+
+def _train_stage(
+    cfg: PipelineConfig, task: str, demos: dict[str, Any], cache: StageCache
+) -> dict[str, Any]:
+    from vlafail_rl.policies import checkpoint_fingerprint
+    from vlafail_rl.training import TrainConfig, train
+
+    if cfg.ckpt_root is not None:
+        ckpt = Path(cfg.ckpt_root) / task / "checkpoint"
+        inputs = {"external": str(ckpt), "fingerprint": checkpoint_fingerprint(ckpt)}
+        summary_path = ckpt.parent / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        result = {
+            "checkpoint": str(ckpt),
+            "fingerprint": inputs["fingerprint"],
+            "id_success": summary.get("id_success"),
+            "train_seconds": summary.get("train_seconds"),
+        }
+        return cache.run("train", inputs, lambda d: result)
+    inputs = {
+        "task": task,
+        "dataset": demos["dataset"],
+        "steps": cfg.train_steps,
+        "batch_size": cfg.batch_size,
+        "lr": cfg.lr,
+        "arch": cfg.arch,
+        "eval_episodes": cfg.train_eval_episodes,
+        "seed": cfg.seed,
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        summary = train(
+            TrainConfig(
+                task=task,
+                data=Path(demos["path"]),
+                out=d,
+                steps=cfg.train_steps,
+                batch_size=cfg.batch_size,
+                lr=cfg.lr,
+                arch=cfg.arch,
+                eval_episodes=cfg.train_eval_episodes,
+                seed=cfg.seed,
+                wandb=cfg.wandb_mode != "disabled",
+                wandb_mode=cfg.wandb_mode,
+            )
+        )
+        return {k: summary[k] for k in ("checkpoint", "fingerprint", "id_success", "train_seconds")}
+
+    return cache.run("train", inputs, make)
+
+
+def _llmd_stage(
+    cfg: PipelineConfig,
+    demos: dict[str, Any],
+    trained: dict[str, Any],
+    cache: StageCache,
+) -> dict[str, Any]:
+    from vlafail_rl.data.demos import load_dataset
+    from vlafail_rl.policies import load_policy
+    from vlafail_rl.training import fit_llmd
+
+    inputs = {
+        "fingerprint": trained["fingerprint"],
+        "dataset": demos["dataset"],
+        "lam": cfg.lam,
+        "seeds": cfg.seeds,
+        "global": cfg.ablations,
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        policy, meta = load_policy(trained["checkpoint"])
+        data, _ = load_dataset(demos["path"])
+        obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
+        out: dict[str, Any] = {"num_samples": int(obs.shape[0])}
+        fits = [(s, True) for s in range(cfg.seeds)] + ([(0, False)] if cfg.ablations else [])
+        for s, token_wise in fits:
+            p = policy.with_noise_seed(policy.config.noise_seed + s) if s else policy
+            stats = fit_llmd(p, obs, meta["fingerprint"], cfg.lam, token_wise, progress=True)
+            name = f"seed{s}" if token_wise else "global"
+            path = stats.save(d / f"llmd_{name}.safetensors")
+            out[name] = {"path": str(path), "digest": file_digest(path)}
+        return out
+
+    return cache.run("llmd", inputs, make)
+
+
+def _collect_stage(
+    cfg: PipelineConfig,
+    task: str,
+    name: str,
+    suite: str,
+    episodes: int,
+    base_seed: int,
+    trained: dict[str, Any],
+    llmd: dict[str, Any],
+    cache: StageCache,
+    thresholds: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
+
+    inputs = {
+        "task": task,
+        "suite": suite,
+        "episodes": episodes,
+        "base_seed": base_seed,
+        "fingerprint": trained["fingerprint"],
+        "stats": llmd["seed0"]["digest"],
+        "thresholds": None if thresholds is None else thresholds["digest"],
+        "v_min": cfg.v_min,
+        "ema": cfg.ema,
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        collect_rollouts(
+            CollectConfig(
+                ckpt=Path(trained["checkpoint"]),
+                stats=Path(llmd["seed0"]["path"]),
+                task=task,
+                suite=suite,
+                episodes=episodes,
+                out=d,
+                workers=cfg.workers,
+                seed=base_seed,
+                thresholds=None if thresholds is None else Path(thresholds["path"]),
+                v_min=cfg.v_min,
+                ema=cfg.ema,
+            )
+        )
+        return {"path": str(d), "digest": _collection_digest(d), "suite": suite}
+
+    return cache.run(name, inputs, make)
+
+
+def _calibration_episodes(cfg: PipelineConfig, path: str | Path) -> list[Any]:
+    from vlafail_rl.data.rollouts import load_rollouts
+
+    good = [e for e in load_rollouts(path) if e.success]
+    return good[: max(cfg.calibration_sizes)]
+
+
+def _thresholds_stage(
+    cfg: PipelineConfig, calib: dict[str, Any], cache: StageCache
+) -> dict[str, Any]:
+    from vlafail_rl.calibration import calibrate
+
+    inputs = {"calibration": calib["digest"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
+
+    def make(d: Path) -> dict[str, Any]:
+        good = _calibration_episodes(cfg, calib["path"])
+        if not good:
+            raise RuntimeError(
+                f"no successful calibration rollout in {calib['path']}: the policy never "
+                "succeeds in distribution, so thresholds cannot be calibrated (train longer?)"
+            )
+        scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
+        path = calibrate(scores, cfg.alpha).save(d / "thresholds.json")
+        return {"path": str(path), "digest": file_digest(path), "num_calibration": len(good)}
+
+    return cache.run("thresholds", inputs, make)
+
+
+class TaskScores:
+    """Per-step scores of every detector on a task's calibration and test episodes.
+
+    Attributes:
+        calibration: detector -> per-episode score arrays of the successful calibration
+            episodes (in collection order).
+        test: detector -> per-episode score arrays of the test episodes.
+        failed: per test episode, whether it failed.
+        test_meta: per test episode, ``{"suite", "index", "seed", "success"}``.
+    """
+
+    def __init__(
+        self,
+        calibration: dict[str, list[np.ndarray]],
+        test: dict[str, list[np.ndarray]],
+        test_meta: list[dict[str, Any]],
+    ) -> None:
+        self.calibration = calibration
+        self.test = test
+        self.test_meta = test_meta
+        self.failed = np.array([not m["success"] for m in test_meta], dtype=bool)
+
+
+def _acc_variants(cfg: PipelineConfig, chunk_ee_pos: torch.Tensor, executed: int) -> dict:
+    from vlafail_rl.detectors import acc_scores
+
+    pos = chunk_ee_pos.double()
+    horizon = pos.shape[-2]
+    out = {
+        "acc_novnorm": acc_scores(pos, executed, alpha=cfg.ema, velocity_norm=False),
+    }
+    for o in sorted(set(cfg.overlaps)):
+        if o < horizon - executed:
+            out[f"acc_O{o}"] = acc_scores(pos, executed, o, cfg.v_min, cfg.ema)
+    return out
+
+
+def _scores_stage(
+    cfg: PipelineConfig,
+    seed: int,
+    trained: dict[str, Any],
+    llmd: dict[str, Any],
+    calib: dict[str, Any],
+    tests: list[dict[str, Any]],
+    cache: StageCache,
+) -> dict[str, Any]:
+    from vlafail_rl.data.replay import replay_scores
+    from vlafail_rl.data.rollouts import load_rollouts
+    from vlafail_rl.detectors import LLMDStatistics, ace_cell_size
+    from vlafail_rl.policies import load_policy
+
+    inputs = {
+        "seed": seed,
+        "calibration": calib["digest"],
+        "n_calibration": max(cfg.calibration_sizes),
+        "tests": [t["digest"] for t in tests],
+        "llmd": llmd[f"seed{seed}"]["digest"],
+        "global": llmd["global"]["digest"] if cfg.ablations and seed == 0 else None,
+        "baselines": list(cfg.baselines),
+        "samples": cfg.samples,
+        "ace_alpha": cfg.ace_alpha,
+        "overlaps": list(cfg.overlaps),
+        "v_min": cfg.v_min,
+        "ema": cfg.ema,
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        policy, _ = load_policy(trained["checkpoint"])
+        base_noise = policy.config.noise_seed
+        llmd_policy = policy.with_noise_seed(base_noise + seed) if seed else policy
+        stats = LLMDStatistics.load(llmd[f"seed{seed}"]["path"])
+        global_stats = (
+            LLMDStatistics.load(llmd["global"]["path"]) if inputs["global"] is not None else None
+        )
+        calib_eps = _calibration_episodes(cfg, calib["path"])
+        splits = [("calibration", e) for e in calib_eps]
+        for t in tests:
+            splits += [("test", e) for e in load_rollouts(t["path"])]
+        cell = None
+        if "ace" in cfg.baselines:
+            chunks = torch.cat(
+                [e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in calib_eps]
+            )
+            cell = ace_cell_size(chunks, cfg.ace_alpha)
+        tensors: dict[str, torch.Tensor] = {}
+        meta: list[dict[str, Any]] = []
+        r = policy.config.executed
+        for k, (split, e) in enumerate(tqdm(splits, desc=f"scores seed {seed}", unit="ep")):
+            obs = e.steps["observation"]
+            s: dict[str, torch.Tensor] = {"acc": e.steps["acc"].reshape(-1)}
+            if seed == 0:
+                s["llmd"] = e.steps["llmd"].reshape(-1)
+            else:
+                with torch.no_grad():
+                    s["llmd"] = stats.score(llmd_policy.last_layer_features(obs.float()))
+            if global_stats is not None:
+                with torch.no_grad():
+                    s["llmd_global"] = global_stats.score(policy.last_layer_features(obs.float()))
+                s.update(_acc_variants(cfg, e.steps["chunk_ee_pos"], r))
+            if cfg.baselines:
+                rs = replay_scores(
+                    policy, e, tuple(cfg.baselines), cfg.samples, cell, 1_000_003 * seed + k
+                )
+                s.update({name: v.reshape(-1) for name, v in rs.items()})
+            for name, v in s.items():
+                tensors[f"{k}/{name}"] = v.detach().double().cpu().contiguous()
+            meta.append(
+                {
+                    "split": split,
+                    "suite": e.meta.get("suite"),
+                    "index": e.index,
+                    "seed": e.seed,
+                    "success": bool(e.success),
+                }
+            )
+        path = d / "scores.safetensors"
+        save_file(tensors, str(path), metadata={"episodes": json.dumps(meta)})
+        return {"path": str(path), "digest": file_digest(path), "episodes": len(meta)}
+
+    return cache.run(f"scores-seed{seed}", inputs, make)
+
+
+def load_scores(path: str | Path) -> TaskScores:
+    """Reads a ``scores.safetensors`` file written by the scores stage (no code executed)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as fh:
+        meta = json.loads((fh.metadata() or {})["episodes"])
+    tensors = load_file(str(path))
+    calibration: dict[str, list[np.ndarray]] = {}
+    test: dict[str, list[np.ndarray]] = {}
+    test_meta = []
+    for k, m in enumerate(meta):
+        target = calibration if m["split"] == "calibration" else test
+        prefix = f"{k}/"
+        for key, v in tensors.items():
+            if key.startswith(prefix):
+                target.setdefault(key[len(prefix) :], []).append(v.numpy())
+        if m["split"] == "test":
+            test_meta.append(m)
+    return TaskScores(calibration, test, test_meta)
+
+
+def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
+    """Runs (or skips, when cached) every stage of one task; returns their results."""
+    from vlafail_rl.pipeline.evaluation import evaluate_stage
+
+    cache = StageCache(cfg.run_dir / task)
+    demos = _demos_stage(cfg, task, cache)
+    trained = _train_stage(cfg, task, demos, cache)
+    llmd = _llmd_stage(cfg, demos, trained, cache)
+    calib = _collect_stage(
+        cfg,
+        task,
+        "rollouts-calibration",
+        "id",
+        cfg.calibration_rollouts,
+        1000 * cfg.seed + 1,
+        trained,
+        llmd,
+        cache,
+    )
+    thresholds = _thresholds_stage(cfg, calib, cache)
+    tests = []
+    for suite in _suites(cfg, task):
+        tests.append(
+            _collect_stage(
+                cfg,
+                task,
+                f"rollouts-test-{suite}",
+                suite,
+                cfg.test_episodes,
+                _suite_seed(cfg.seed, suite),
+                trained,
+                llmd,
+                cache,
+                thresholds,
+            )
+        )
+    scores = [_scores_stage(cfg, s, trained, llmd, calib, tests, cache) for s in range(cfg.seeds)]
+    metrics = evaluate_stage(cfg, task, scores, cache)
+    return {
+        "task": task,
+        "train": trained,
+        "thresholds": thresholds,
+        "llmd": llmd,
+        "tests": tests,
+        "scores": scores,
+        "metrics": metrics,
+        "events": list(cache.events),
+    }
