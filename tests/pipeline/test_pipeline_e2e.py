@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -142,6 +143,7 @@ def test_benchmark_script_publishes_the_cached_report(first, tmp_path):
         "run_benchmark", ROOT / "scripts" / "run_benchmark.py"
     )
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their module's annotations
     spec.loader.exec_module(module)
     docs = tmp_path / "docs" / "results.md"
     args = ["--pipeline.run-dir", str(cfg.run_dir), "--no-overhead", "--docs", str(docs)]
