@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
 
@@ -26,6 +27,10 @@ class Demos:
     """First seed tried."""
     max_seeds: int | None = None
     """Stop after trying this many seeds (default: 20 x num)."""
+    obs_mode: Literal["state", "rgb"] = "state"
+    """state, or rgb: also store every step's camera image (pixels) for image policies."""
+    image_size: int = 64
+    """With rgb: side of the stored images (the 128x128 camera, area-downsampled; 0 keeps 128)."""
 
     def run(self) -> Path:
         cfg = DemoConfig(
@@ -36,6 +41,8 @@ class Demos:
             start_seed=self.start_seed,
             max_seeds=self.max_seeds,
             workers=self.workers,
+            obs_mode=self.obs_mode,
+            image_size=self.image_size,
         )
         return generate_demos(cfg)
 
@@ -44,7 +51,10 @@ def main(cmd: Demos) -> None:
     path = cmd.run()
     _, doc = load_dataset(path)
     lengths = doc["demo_lengths"]
+    obs = doc.get("obs_mode", "state")
+    if obs == "rgb":
+        obs = f"rgb {doc['image_size']}x{doc['image_size']}"
     print(
-        f"{doc['num_episodes']} {doc['task']} demos ({doc['control_mode']}, horizon "
-        f"{doc['horizon']}, demo lengths {min(lengths)}-{max(lengths)} steps) in {path}"
+        f"{doc['num_episodes']} {doc['task']} demos ({doc['control_mode']}, {obs} observations, "
+        f"horizon {doc['horizon']}, demo lengths {min(lengths)}-{max(lengths)} steps) in {path}"
     )

@@ -6,7 +6,7 @@ For each seed, one demonstration is made in three steps, all in-process:
    (``pd_joint_pos``; mplib needs numpy < 2);
 2. ManiSkill's control-mode converter replays it in the policy's control mode (e.g.
    ``pd_ee_delta_pos``), recording the state observation before every action, the action, the
-   end-effector pose and success;
+   end-effector pose and success (with ``obs_mode="rgb"`` also the camera image, see below);
 3. the episode is padded to the task's fixed horizon with *stationary* actions (zero motion,
    gripper as last commanded): the paper's policies return to rest and stay there. Only demos
    that succeed at the horizon are kept.
@@ -15,7 +15,16 @@ Every finished demo is written at once to its own safetensors file (atomic renam
 seed that failed is logged, so an interrupted run loses nothing and a rerun continues where it
 stopped. :func:`build_dataset` stacks the demos into a TensorDict memory map (``data/``, batch
 ``[N]``, per-step fields ``[N, T, ...]``) next to ``dataset.json`` (task, suite, control mode,
-horizon, seeds, versions); :func:`load_dataset` reads it back without executing code.
+horizon, obs mode, image size, seeds, versions); :func:`load_dataset` reads it back without
+executing code.
+
+RGB demos (``DemoConfig(obs_mode="rgb")``) are replayed in an env with ManiSkill's ``rgb``
+observations, the same camera (``base_camera``, 128 x 128) and the same state vector
+(``agent`` and ``extra``, which in ``rgb`` mode holds no object poses) as
+``ManiSkillEnv(obs_mode="rgb")``. Each step's image is stored as ``pixels`` ``[S, S, 3]`` uint8,
+area-downsampled to ``image_size`` (default 64: a quarter of the bytes, about 1.2 MB per
+PickCube demo) by :func:`~vlafail_rl.policies.module.resize_pixels`, the helper
+:class:`~vlafail_rl.policies.FlowPolicyActor` applies to camera images at run time.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -37,6 +46,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from vlafail_rl.envs.registry import TaskSpec, get_suite, get_task, register_tasks
+from vlafail_rl.policies.module import resize_pixels
 
 __all__ = ["DemoConfig", "build_dataset", "generate_demos", "load_dataset", "make_demo"]
 
@@ -45,6 +55,9 @@ logger = logging.getLogger(__name__)
 DATASET_FORMAT = "vlafail-demos"
 DATASET_VERSION = 1
 _STEP_KEYS = ("obs", "action", "ee_pos", "ee_quat", "success")
+OBS_MODES = ("state", "rgb")
+CAMERA_SIZE = 128
+"""Side of the ManiSkill task cameras (``base_camera``) that ``rgb`` observations read."""
 
 
 @dataclass(frozen=True)
@@ -60,6 +73,12 @@ class DemoConfig:
         start_seed: first seed tried; seeds are tried in increasing order.
         max_seeds: give up after trying this many seeds (None: 20 x ``num``).
         workers: parallel processes (each runs its own simulator).
+        obs_mode: ``"state"`` or ``"rgb"`` (also store every step's camera image as
+            ``pixels``; the state vector is then the one ``ManiSkillEnv(obs_mode="rgb")``
+            writes, without object poses).
+        image_size: with ``"rgb"``, the stored image side: the 128 x 128 camera image is
+            area-downsampled to it (0 keeps the camera's 128; must be a multiple of 8, as the
+            policy's image encoder requires). Ignored with ``"state"``.
     """
 
     task: str = "PickCube"
@@ -70,6 +89,8 @@ class DemoConfig:
     start_seed: int = 0
     max_seeds: int | None = None
     workers: int = 1
+    obs_mode: str = "state"
+    image_size: int = 64
 
     def __post_init__(self) -> None:
         get_task(self.task)  # a clear error naming the valid tasks
@@ -79,23 +100,53 @@ class DemoConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.start_seed < 0:
             raise ValueError(f"start_seed must be >= 0, got {self.start_seed}")
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+        _check_image_size(self.image_size)
+
+    @property
+    def stored_image_size(self) -> int:
+        """The side of the stored images (0 for state demos)."""
+        if self.obs_mode != "rgb":
+            return 0
+        return self.image_size or CAMERA_SIZE
+
+
+def _check_image_size(image_size: int) -> None:
+    if (
+        isinstance(image_size, bool)
+        or not isinstance(image_size, int)
+        or image_size < 0
+        or image_size % 8
+        or image_size > CAMERA_SIZE
+    ):
+        raise ValueError(
+            f"image_size must be 0 (the camera's {CAMERA_SIZE}) or a multiple of 8 up to "
+            f"{CAMERA_SIZE}, got {image_size!r}"
+        )
 
 
 class _Recorder:
-    """A thin gymnasium-style wrapper recording what a converter does to the env."""
+    """A thin gymnasium-style wrapper recording what a converter does to the env.
 
-    def __init__(self, env: Any) -> None:
+    ``image_size`` > 0 records the first camera's RGB image of every step, resized to it.
+    """
+
+    def __init__(self, env: Any, image_size: int = 0) -> None:
         self.env = env
         self.unwrapped = env.unwrapped
+        self.image_size = image_size
         self.clear()
 
     def clear(self) -> None:
         self.obs: list[torch.Tensor] = []
+        self.pixels: list[torch.Tensor] = []
         self.actions: list[torch.Tensor] = []
         self.ee_pos: list[torch.Tensor] = []
         self.ee_quat: list[torch.Tensor] = []
         self.success: list[bool] = []
         self._last_obs: torch.Tensor | None = None
+        self._last_pixels: torch.Tensor | None = None
 
     def _pose(self) -> None:
         tcp = self.unwrapped.agent.tcp.pose
@@ -105,19 +156,35 @@ class _Recorder:
     def reset(self, **kwargs: Any):
         self.clear()
         obs, info = self.env.reset(**kwargs)
-        self._last_obs = self._state(obs)
+        self._observe(obs)
         return obs, info
 
-    @staticmethod
-    def _state(obs: Any) -> torch.Tensor | None:
-        return obs[0].float().cpu() if isinstance(obs, torch.Tensor) else None  # "none" mode: {}
+    def _observe(self, obs: Any) -> None:
+        """The state vector (and image) of a raw observation, as ``ManiSkillEnv`` reads it."""
+        self._last_pixels = None
+        if isinstance(obs, torch.Tensor):  # "state" mode
+            self._last_obs = obs[0].float().cpu()
+        elif isinstance(obs, dict) and "sensor_data" in obs:  # "rgb" mode
+            from mani_skill.utils.common import flatten_state_dict
+
+            state = flatten_state_dict(
+                {k: v for k, v in obs.items() if k in ("agent", "extra")}, use_torch=True
+            )
+            self._last_obs = state[0].float().cpu()
+            cams = obs["sensor_data"]
+            rgb = cams[next(iter(cams))]["rgb"][0].cpu()
+            self._last_pixels = resize_pixels(rgb, self.image_size) if self.image_size else rgb
+        else:  # "none" mode: {}
+            self._last_obs = None
 
     def step(self, action: Any):
         self.obs.append(self._last_obs)
+        if self._last_pixels is not None:
+            self.pixels.append(self._last_pixels)
         self._pose()
         self.actions.append(torch.as_tensor(action).reshape(-1).float().cpu())
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self._last_obs = self._state(obs)
+        self._observe(obs)
         self.success.append(bool(info["success"].reshape(-1)[0]))
         return obs, reward, terminated, truncated, info
 
@@ -129,7 +196,13 @@ class _DemoMaker:
     """Per-process simulators for one task, reused across seeds."""
 
     def __init__(
-        self, task: str, control_mode: str | None, horizon: int | None, suite: str = "id"
+        self,
+        task: str,
+        control_mode: str | None,
+        horizon: int | None,
+        suite: str = "id",
+        obs_mode: str = "state",
+        image_size: int = 0,
     ) -> None:
         import gymnasium as gym
 
@@ -148,8 +221,11 @@ class _DemoMaker:
         self.ori_env = gym.make(
             self.spec.env_id, obs_mode="none", control_mode="pd_joint_pos", **common
         )
+        if obs_mode == "rgb":  # the camera renders on SAPIEN's CPU (or any) Vulkan device
+            common["render_backend"] = "cpu"
         self.env = _Recorder(
-            gym.make(self.spec.env_id, obs_mode="state", control_mode=self.control_mode, **common)
+            gym.make(self.spec.env_id, obs_mode=obs_mode, control_mode=self.control_mode, **common),
+            image_size=image_size if obs_mode == "rgb" else 0,
         )
 
     def solve(self, seed: int) -> list[torch.Tensor] | None:
@@ -188,18 +264,21 @@ class _DemoMaker:
             self.env.step(hold.unsqueeze(0))
         if not self.env.success[-1]:
             return {"seed": seed, "ok": False, "reason": "not successful at the horizon"}
+        tensors = {
+            "obs": torch.stack(self.env.obs),
+            "action": torch.stack(self.env.actions),
+            "ee_pos": torch.stack(self.env.ee_pos),
+            "ee_quat": torch.stack(self.env.ee_quat),
+            "success": torch.tensor(self.env.success),
+        }
+        if self.env.pixels:
+            tensors["pixels"] = torch.stack(self.env.pixels)
         return {
             "seed": seed,
             "ok": True,
             "length": length,
             "seconds": time.perf_counter() - start,
-            "tensors": {
-                "obs": torch.stack(self.env.obs),
-                "action": torch.stack(self.env.actions),
-                "ee_pos": torch.stack(self.env.ee_pos),
-                "ee_quat": torch.stack(self.env.ee_quat),
-                "success": torch.tensor(self.env.success),
-            },
+            "tensors": tensors,
         }
 
 
@@ -209,23 +288,30 @@ def make_demo(
     control_mode: str | None = None,
     horizon: int | None = None,
     suite: str = "id",
+    obs_mode: str = "state",
+    image_size: int = 64,
 ) -> dict[str, Any]:
     """One demonstration (a dict with ``ok``, ``tensors``, ``length``), in this process.
 
     ``suite`` other than ``"id"`` plans in a physically perturbed task: the evidence that an
-    OOD setup remains solvable.
+    OOD setup remains solvable. ``obs_mode`` and ``image_size`` as in :class:`DemoConfig`.
     """
-    return _DemoMaker(task, control_mode, horizon, suite).make(seed)
+    if obs_mode not in OBS_MODES:
+        raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+    _check_image_size(image_size)
+    return _DemoMaker(task, control_mode, horizon, suite, obs_mode, image_size).make(seed)
 
 
 # ------------------------------------------------------------------------ worker plumbing
 _WORKER: _DemoMaker | None = None
 
 
-def _init_worker(task: str, control_mode: str | None, horizon: int | None) -> None:
+def _init_worker(
+    task: str, control_mode: str | None, horizon: int | None, obs_mode: str, image_size: int
+) -> None:
     global _WORKER
     torch.set_num_threads(1)
-    _WORKER = _DemoMaker(task, control_mode, horizon)
+    _WORKER = _DemoMaker(task, control_mode, horizon, "id", obs_mode, image_size)
 
 
 def _work(seed: int) -> dict[str, Any]:
@@ -276,14 +362,22 @@ def generate_demos(cfg: DemoConfig, progress: bool = True) -> Path:
 
     Raises:
         RuntimeError: if ``max_seeds`` seeds were tried without reaching ``num`` demos.
-        ValueError: if ``out_dir`` holds demos of another task or control mode.
+        ValueError: if ``out_dir`` holds demos of another task, control mode, horizon, obs mode
+            or image size.
     """
     spec = get_task(cfg.task)
     control_mode = cfg.control_mode or spec.control_mode
     horizon = int(cfg.horizon or spec.horizon)
     out = Path(cfg.out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    meta = {"task": spec.name, "control_mode": control_mode, "horizon": str(horizon)}
+    image_size = cfg.stored_image_size
+    meta = {
+        "task": spec.name,
+        "control_mode": control_mode,
+        "horizon": str(horizon),
+        "obs_mode": cfg.obs_mode,
+        "image_size": str(image_size),
+    }
     _check_same_config(out, meta)
     ok, failed = _done_seeds(out)
     max_seeds = cfg.max_seeds or 20 * cfg.num
@@ -313,13 +407,19 @@ def generate_demos(cfg: DemoConfig, progress: bool = True) -> Path:
 
     if have < cfg.num:
         if cfg.workers == 1:
-            maker = _DemoMaker(spec.name, control_mode, horizon)
+            maker = _DemoMaker(spec.name, control_mode, horizon, "id", cfg.obs_mode, image_size)
             for seed in seeds:
                 record(maker.make(seed))
                 if have >= cfg.num:
                     break
         else:
-            _run_parallel(cfg, spec.name, control_mode, horizon, seeds, record, lambda: have)
+            _run_parallel(
+                cfg,
+                (spec.name, control_mode, horizon, cfg.obs_mode, image_size),
+                seeds,
+                record,
+                lambda: have,
+            )
     bar.close()
     if have < cfg.num:
         raise RuntimeError(
@@ -329,13 +429,16 @@ def generate_demos(cfg: DemoConfig, progress: bool = True) -> Path:
     return build_dataset(out, cfg.num, cfg.start_seed)
 
 
-def _run_parallel(cfg, task, control_mode, horizon, seeds: Iterable[int], record, have) -> None:
+def _run_parallel(
+    cfg: DemoConfig,
+    worker_args: tuple[str, str, int, str, int],
+    seeds: Iterable[int],
+    record: Callable[[dict[str, Any]], None],
+    have: Callable[[], int],
+) -> None:
     ctx = get_context("spawn")  # fresh interpreters: no simulator state crosses a fork
     with ProcessPoolExecutor(
-        cfg.workers,
-        mp_context=ctx,
-        initializer=_init_worker,
-        initargs=(task, control_mode, horizon),
+        cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=worker_args
     ) as pool:
         pending: set[Future] = set()
         seed_iter = iter(seeds)
@@ -359,12 +462,19 @@ def _run_parallel(cfg, task, control_mode, horizon, seeds: Iterable[int], record
                 return
 
 
+_META_DEFAULTS = {"obs_mode": "state", "image_size": "0"}  # episodes written before RGB demos
+
+
+def _episode_meta(path: Path) -> dict[str, str]:
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as fh:
+        return {**_META_DEFAULTS, **(fh.metadata() or {})}
+
+
 def _check_same_config(out: Path, meta: dict[str, str]) -> None:
     for path in sorted((out / "episodes").glob("seed_*.safetensors"))[:1]:
-        from safetensors import safe_open
-
-        with safe_open(str(path), framework="pt") as fh:
-            have = fh.metadata() or {}
+        have = _episode_meta(path)
         for key, value in meta.items():
             if have.get(key) != value:
                 raise ValueError(
@@ -387,17 +497,24 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         paths = paths[:num]
     if not paths:
         raise ValueError(f"no episode files in {out / 'episodes'}")
-    episodes, seeds, lengths, meta = [], [], [], {}
-    from safetensors import safe_open
-
+    episodes, seeds, lengths = [], [], []
+    first: dict[str, str] = {}
     for p in paths:
         episodes.append(load_file(str(p)))
-        with safe_open(str(p), framework="pt") as fh:
-            meta = fh.metadata() or {}
+        meta = _episode_meta(p)
+        first = first or meta
+        for key in ("task", "control_mode", "horizon", "obs_mode", "image_size"):
+            if meta.get(key) != first.get(key):
+                raise ValueError(
+                    f"{p} has {key}={meta.get(key)!r} but {paths[0]} has {first.get(key)!r}: "
+                    "one dataset holds demos of one configuration"
+                )
         seeds.append(int(meta["seed"]))
         lengths.append(int(meta["length"]))
+    meta = first
+    keys = _STEP_KEYS + (("pixels",) if meta["obs_mode"] == "rgb" else ())
     data = TensorDict(
-        {k: torch.stack([e[k] for e in episodes]) for k in _STEP_KEYS}, batch_size=[len(paths)]
+        {k: torch.stack([e[k] for e in episodes]) for k in keys}, batch_size=[len(paths)]
     )
     data["seed"] = torch.tensor(seeds, dtype=torch.int64)
     data["episode_id"] = torch.arange(len(paths), dtype=torch.int64)
@@ -422,7 +539,8 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         "task": meta["task"],
         "suite": "id",
         "control_mode": meta["control_mode"],
-        "obs_mode": "state",
+        "obs_mode": meta["obs_mode"],
+        "image_size": int(meta["image_size"]),
         "horizon": int(meta["horizon"]),
         "num_episodes": len(paths),
         "seeds": seeds,
