@@ -13,7 +13,8 @@ Train = TrainConfig
 def main_train(cmd: TrainConfig) -> None:
     summary = train(cmd)
     print(
-        f"{summary['task']}: {summary['train_steps']} steps in {summary['train_seconds']:.0f} s, "
+        f"{summary['task']} ({summary['obs_mode']} observations): {summary['train_steps']} "
+        f"steps in {summary['train_seconds']:.0f} s, "
         f"loss {summary['first_loss']:.3f} -> {summary['last_loss']:.3f}, ID success "
         f"{summary['id_success']:.0%} over {summary['eval_episodes']} rollouts\n"
         f"Checkpoint: {summary['checkpoint']} (fingerprint {summary['fingerprint']})"

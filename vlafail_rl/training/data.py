@@ -13,9 +13,12 @@ class ChunkWindows:
 
     Demos are padded to the horizon with stationary actions; windows running past the horizon
     repeat the last (stationary) action, so chunks near the end teach the policy to hold still.
+    When the dataset holds camera images (``pixels`` ``[N, T, S, S, 3]`` uint8, from RGB demos),
+    every sample also carries ``pixels[t]`` (kept uint8; the policy's encoder scales them).
 
     Args:
-        data: a demo dataset (batch ``[N]``; ``obs`` ``[N, T, O]``, ``action`` ``[N, T, D]``).
+        data: a demo dataset (batch ``[N]``; ``obs`` ``[N, T, O]``, ``action`` ``[N, T, D]``,
+            optionally ``pixels``).
         chunk_length: H.
 
     Example:
@@ -39,9 +42,31 @@ class ChunkWindows:
         chunks = padded.unfold(1, chunk_length, 1).permute(0, 1, 3, 2)  # [N, T, H, D]
         self.obs = obs.reshape(n * t, -1)
         self.chunks = chunks.reshape(n * t, chunk_length, d).contiguous()
+        self.pixels: torch.Tensor | None = None
+        if "pixels" in data.keys():
+            pix = torch.as_tensor(data["pixels"])
+            if (
+                pix.ndim != 5
+                or pix.shape[:2] != (n, t)
+                or pix.shape[-1] != 3
+                or pix.dtype != torch.uint8
+            ):
+                raise ValueError(
+                    f"expected pixels [N, T, S, S, 3] uint8 with N, T = {n}, {t}, got "
+                    f"{tuple(pix.shape)} {pix.dtype}"
+                )
+            self.pixels = pix.reshape(n * t, *pix.shape[2:])
+
+    @property
+    def image_size(self) -> int:
+        """Side of the images (0 without pixels)."""
+        return 0 if self.pixels is None else int(self.pixels.shape[-2])
 
     def __len__(self) -> int:
         return self.obs.shape[0]
 
     def batch(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
-        return {"obs": self.obs[index], "action": self.chunks[index]}
+        out = {"obs": self.obs[index], "action": self.chunks[index]}
+        if self.pixels is not None:
+            out["pixels"] = self.pixels[index]
+        return out

@@ -35,19 +35,28 @@ def evaluate_success(
     noise: NoiseMode = "fixed",
     control_mode: str | None = None,
     progress: bool = False,
+    render_backend: str | None = None,
 ) -> SuccessRate:
     """Runs ``episodes`` fixed-horizon rollouts and counts success at the horizon.
 
     The evaluation seeds (``seed`` onwards) are disjoint from the demonstration seeds (which
-    start at 0) by default.
+    start at 0) by default. A policy with an image encoder (``config.image_size > 0``) is
+    evaluated in ``ManiSkillEnv(obs_mode="rgb")``, whose camera images the actor resizes to
+    the policy's ``image_size``; ``render_backend`` defaults to ``"cpu"`` there (SAPIEN's
+    renderer on any Vulkan device, lavapipe included) and to ``"none"`` for state policies.
     """
     c = policy.config
+    obs_mode = "rgb" if c.image_size else "state"
+    if render_backend is None:
+        render_backend = "cpu" if obs_mode == "rgb" else "none"
     env = ManiSkillEnv(
         task,
         suite,
         chunk=ChunkConfig(c.chunk_length, c.executed),
         seed=seed,
         control_mode=control_mode,
+        obs_mode=obs_mode,
+        render_backend=render_backend,
     )
     actor = FlowPolicyActor(policy, noise=noise, features=False)
     queries = env.horizon // c.executed

@@ -12,6 +12,7 @@ from tqdm.auto import tqdm
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.detectors import LLMDStatistics
 from vlafail_rl.policies import ChunkedFlowPolicy, load_policy
+from vlafail_rl.policies.module import resize_pixels
 
 __all__ = ["fit_llmd", "fit_llmd_from_files"]
 
@@ -19,11 +20,18 @@ logger = logging.getLogger(__name__)
 
 
 def _feature_batches(
-    policy: ChunkedFlowPolicy, obs: torch.Tensor, batch_size: int, progress: bool
+    policy: ChunkedFlowPolicy,
+    obs: torch.Tensor,
+    pixels: torch.Tensor | None,
+    batch_size: int,
+    progress: bool,
 ) -> Iterator[torch.Tensor]:
     n = obs.shape[0]
+    size = policy.config.image_size
     for start in tqdm(range(0, n, batch_size), desc="fit LLMD", unit="batch", disable=not progress):
-        yield policy.last_layer_features(obs[start : start + batch_size].float())
+        stop = start + batch_size
+        pix = None if pixels is None or not size else resize_pixels(pixels[start:stop], size)
+        yield policy.last_layer_features(obs[start:stop].float(), pix)
 
 
 def fit_llmd(
@@ -34,11 +42,29 @@ def fit_llmd(
     token_wise: bool = True,
     batch_size: int = 512,
     progress: bool = False,
+    pixels: torch.Tensor | None = None,
 ) -> LLMDStatistics:
-    """Streams ``f*(o)`` of every observation ``[M, O]`` into LLMD statistics."""
+    """Streams ``f*(o)`` of every observation ``[M, O]`` into LLMD statistics.
+
+    An RGB policy (``config.image_size > 0``) also needs the camera images ``[M, S, S, 3]``
+    uint8 of those observations (resized to its ``image_size`` batch by batch).
+
+    Raises:
+        ValueError: if an RGB policy gets no pixels, or pixels do not match ``obs``.
+    """
+    if policy.config.image_size:
+        if pixels is None:
+            raise ValueError(
+                f"this policy has an image encoder (image_size={policy.config.image_size}): "
+                "pass the pixels of the observations (an RGB demo dataset)"
+            )
+        if pixels.shape[0] != obs.shape[0]:
+            raise ValueError(
+                f"pixels hold {pixels.shape[0]} images for {obs.shape[0]} observations"
+            )
     policy.eval()
     return LLMDStatistics.fit(
-        _feature_batches(policy, obs, batch_size, progress),
+        _feature_batches(policy, obs, pixels, batch_size, progress),
         lam=lam,
         token_wise=token_wise,
         noise_seed=policy.config.noise_seed,
@@ -55,11 +81,25 @@ def fit_llmd_from_files(
     batch_size: int = 512,
     progress: bool = True,
 ) -> Path:
-    """``vlafail fit-llmd``: fits on every step of every demo and saves next to the checkpoint."""
+    """``vlafail fit-llmd``: fits on every step of every demo and saves next to the checkpoint.
+
+    RGB policies read the dataset's ``pixels`` too (an RGB demo dataset is required).
+    """
     policy, meta = load_policy(ckpt)
-    dataset, _ = load_dataset(data)
+    dataset, doc = load_dataset(data)
     obs = torch.as_tensor(dataset["obs"]).reshape(-1, dataset["obs"].shape[-1])
-    stats = fit_llmd(policy, obs, meta["fingerprint"], lam, token_wise, batch_size, progress)
+    pixels = None
+    if policy.config.image_size:
+        if "pixels" not in dataset.keys():
+            raise ValueError(
+                f"{ckpt} is an RGB policy (image_size={policy.config.image_size}) but {data} "
+                f"holds {doc.get('obs_mode', 'state')!r} demos without pixels"
+            )
+        pix = torch.as_tensor(dataset["pixels"])
+        pixels = pix.reshape(-1, *pix.shape[2:])
+    stats = fit_llmd(
+        policy, obs, meta["fingerprint"], lam, token_wise, batch_size, progress, pixels=pixels
+    )
     name = "llmd_stats.safetensors" if token_wise else "llmd_stats_global.safetensors"
     path = Path(out) if out is not None else Path(ckpt) / name
     stats.save(path)

@@ -1,4 +1,9 @@
-"""One trainer for every task: fine-tune (or train from scratch) a ChunkedFlowPolicy on demos.
+"""One trainer for every task and observation mode: fine-tune (or train from scratch) a
+ChunkedFlowPolicy on demos.
+
+The dataset decides the observation mode: state demos give a state policy; RGB demos (with
+``pixels``) give a policy with an image encoder of the dataset's ``image_size``, trained on the
+stored images and evaluated in ``ManiSkillEnv(obs_mode="rgb")``.
 
 AdamW with linear warm-up and cosine decay, gradient clipping, an exponential moving average
 (EMA) of the weights (the EMA weights are what is evaluated and saved), seeding, periodic
@@ -138,7 +143,15 @@ def _log(loggers: list[Any], values: dict[str, float], step: int) -> None:
             lg.log_scalar(k, v, step=step)
 
 
+def _data_image_size(data: Any, doc: dict) -> int:
+    """The side of the dataset's images (0 for state demos)."""
+    if "pixels" not in data.keys():
+        return 0
+    return int(data["pixels"].shape[-2])
+
+
 def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
+    image_size = _data_image_size(data, doc)
     if cfg.init_from is not None:
         policy, _ = load_policy(cfg.init_from)
         if policy.config.obs_dim != doc["obs_dim"] or policy.config.action_dim != doc["action_dim"]:
@@ -146,10 +159,19 @@ def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
                 f"{cfg.init_from} has obs/action dims {policy.config.obs_dim}/"
                 f"{policy.config.action_dim}, the data {doc['obs_dim']}/{doc['action_dim']}"
             )
+        if policy.config.image_size != image_size:
+            raise ValueError(
+                f"{cfg.init_from} has image_size={policy.config.image_size} but {cfg.data} "
+                f"holds {doc.get('obs_mode', 'state')!r} demos with image size {image_size} "
+                "(0: no images)"
+            )
         return policy.train()
     # PolicyArch holds FlowPolicyConfig's architecture fields; the data fixes the sizes.
     config = FlowPolicyConfig(
-        obs_dim=doc["obs_dim"], action_dim=doc["action_dim"], **asdict(cfg.arch)
+        obs_dim=doc["obs_dim"],
+        action_dim=doc["action_dim"],
+        image_size=image_size,
+        **asdict(cfg.arch),
     )
     normalizer = Normalizer.fit(torch.as_tensor(data["obs"]), torch.as_tensor(data["action"]))
     return ChunkedFlowPolicy(config, normalizer)
@@ -214,6 +236,8 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
         "eval_episodes": final.episodes,
         "init_from": None if cfg.init_from is None else str(cfg.init_from),
         "control_mode": doc["control_mode"],
+        "obs_mode": doc.get("obs_mode", "state"),
+        "image_size": ema.config.image_size,
     }
     ckpt = cfg.out / "checkpoint"
     fingerprint = save_policy(ema, ckpt, meta)

@@ -1,0 +1,176 @@
+"""The RGB observation path end to end: demos with pixels, training, evaluation, LLMD, actor.
+
+Real simulator, tiny sizes: one motion-planned PickCube demo stored at 64 x 64, a width-32
+policy trained for a few dozen steps, one evaluation rollout in ``obs_mode="rgb"``.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
+from vlafail_rl.detectors import LLMDStatistics
+from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
+from vlafail_rl.policies import FlowPolicyActor, load_policy
+from vlafail_rl.policies.module import resize_pixels
+from vlafail_rl.training import ChunkWindows, PolicyArch, TrainConfig, fit_llmd_from_files, train
+
+IMAGE = 64
+
+
+# ---------------------------------------------------------------------- no simulator
+def test_resize_pixels_is_block_mean_and_identity_at_size():
+    img = torch.randint(0, 256, (2, 8, 8, 3), dtype=torch.uint8)
+    small = resize_pixels(img, 4)
+    assert small.shape == (2, 4, 4, 3) and small.dtype == torch.uint8
+    block = img[0, :2, :2].float().mean((0, 1)).round().to(torch.uint8)
+    assert torch.equal(small[0, 0, 0], block)
+    assert resize_pixels(img, 8) is img
+    with pytest.raises(ValueError, match="uint8"):
+        resize_pixels(img.float(), 4)
+    with pytest.raises(ValueError, match=r"\[\.\.\., S, S, 3\]"):
+        resize_pixels(img.permute(0, 3, 1, 2), 4)
+    with pytest.raises(ValueError, match="size must be a positive int, got 0"):
+        resize_pixels(img, 0)
+
+
+def test_chunk_windows_carry_pixels():
+    pix = torch.arange(2 * 5, dtype=torch.uint8).reshape(2, 5, 1, 1, 1).expand(2, 5, 8, 8, 3)
+    data = TensorDict(
+        {"obs": torch.zeros(2, 5, 3), "action": torch.zeros(2, 5, 1), "pixels": pix}, [2]
+    )
+    w = ChunkWindows(data, 3)
+    assert w.image_size == 8
+    batch = w.batch(torch.tensor([0, 6]))
+    assert batch["pixels"].shape == (2, 8, 8, 3) and batch["pixels"].dtype == torch.uint8
+    assert batch["pixels"][:, 0, 0, 0].tolist() == [0, 6]  # sample i is step i's image
+    data["pixels"] = pix.float()
+    with pytest.raises(ValueError, match="uint8"):
+        ChunkWindows(data, 3)
+
+
+def test_demo_config_validation():
+    with pytest.raises(ValueError, match=r"obs_mode must be one of .*'depth'"):
+        DemoConfig(obs_mode="depth")
+    with pytest.raises(ValueError, match=r"image_size .* got 60"):
+        DemoConfig(obs_mode="rgb", image_size=60)
+    assert DemoConfig(obs_mode="rgb", image_size=0).stored_image_size == 128
+    assert DemoConfig(obs_mode="state").stored_image_size == 0
+
+
+# ------------------------------------------------------------------- real simulator
+@pytest.fixture(scope="module")
+def rgb_demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rgb") / "PickCube"
+    cfg = DemoConfig(task="PickCube", num=1, out_dir=out, obs_mode="rgb", image_size=IMAGE)
+    return generate_demos(cfg, progress=False)
+
+
+@pytest.fixture(scope="module")
+def rgb_env():
+    """One RGB env for the module (each costs seconds to build): the camera at 128 x 128."""
+    env = ManiSkillEnv(
+        "PickCube", obs_mode="rgb", render_backend="cpu", chunk=ChunkConfig(16, 8), seed=3
+    )
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def rgb_trained(rgb_demos, tmp_path_factory):
+    cfg = TrainConfig(
+        task="PickCube",
+        data=rgb_demos,
+        out=tmp_path_factory.mktemp("rgb_run"),
+        steps=40,
+        batch_size=32,
+        lr=2e-3,
+        warmup=5,
+        ema=0.0,
+        log_every=1,
+        eval_episodes=1,
+        wandb=False,
+        arch=PolicyArch(width=32, depth=1, heads=2, flow_steps=4),
+    )
+    return train(cfg, progress=False), cfg
+
+
+@pytest.mark.slow
+def test_rgb_dataset_holds_the_envs_images(rgb_demos, rgb_env):
+    data, doc = load_dataset(rgb_demos)
+    assert doc["obs_mode"] == "rgb" and doc["image_size"] == IMAGE
+    horizon = doc["horizon"]
+    assert data["pixels"].shape == (1, horizon, IMAGE, IMAGE, 3)
+    assert data["pixels"].dtype == torch.uint8
+    assert data["obs"].shape == (1, horizon, doc["obs_dim"])
+    assert int(data["pixels"][0].float().std()) > 0  # a real image, not a blank
+    # the state vector and (resized) image are exactly what ManiSkillEnv(obs_mode="rgb") gives
+    td = rgb_env.reset_with_seed(int(data["seed"][0]))
+    torch.testing.assert_close(td["observation"], data["obs"][0, 0])
+    assert torch.equal(resize_pixels(td["pixels"], IMAGE), data["pixels"][0, 0])
+    # the same-config check covers the observation mode
+    with pytest.raises(ValueError, match="obs_mode='rgb', not 'state'"):
+        generate_demos(DemoConfig(task="PickCube", num=1, out_dir=rgb_demos), progress=False)
+
+
+@pytest.mark.slow
+def test_tiny_rgb_policy_trains_and_evaluates_in_rgb(rgb_trained):
+    summary, cfg = rgb_trained
+    policy, meta = load_policy(summary["checkpoint"])
+    assert policy.config.image_size == IMAGE and policy.image_encoder is not None
+    assert meta["obs_mode"] == "rgb" and summary["eval_episodes"] == 1
+    losses = _logged_losses(cfg.out)
+    assert len(losses) == cfg.steps and all(torch.isfinite(torch.tensor(losses)))
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.7 * first, (first, last)
+
+
+def _logged_losses(out) -> list[float]:
+    """The per-step training losses TorchRL's CSV logger wrote (``scalars/train/loss.csv``)."""
+    path = next(p for p in (out / "logs").rglob("loss.csv") if p.parent.name == "train")
+    return [float(line.split(",")[1]) for line in path.read_text().splitlines() if line]
+
+
+@pytest.mark.slow
+def test_fit_llmd_on_rgb_data_depends_on_the_pixels(rgb_trained, rgb_demos, tmp_path):
+    summary, _ = rgb_trained
+    path = fit_llmd_from_files(
+        summary["checkpoint"], rgb_demos, tmp_path / "s.safetensors", batch_size=40, progress=False
+    )
+    policy, meta = load_policy(summary["checkpoint"])
+    stats = LLMDStatistics.load(path, expected_fingerprint=meta["fingerprint"])
+    data, _ = load_dataset(rgb_demos)
+    obs = data["obs"].reshape(-1, data["obs"].shape[-1])
+    pixels = data["pixels"].reshape(-1, IMAGE, IMAGE, 3)
+    feats = policy.last_layer_features(obs, pixels).double()
+    assert stats.num_samples == obs.shape[0]
+    torch.testing.assert_close(stats.mean, feats.mean(0), rtol=1e-6, atol=1e-6)
+    # another image, same state: other features (and another LLMD score)
+    changed = policy.last_layer_features(obs[:4], 255 - pixels[:4])
+    assert (changed - feats[:4].float()).abs().max() > 1e-3
+    assert not torch.allclose(stats.score(changed), stats.score(feats[:4].float()))
+
+
+@pytest.mark.slow
+def test_actor_on_an_rgb_env_writes_action_and_features(rgb_trained, rgb_env):
+    summary, _ = rgb_trained
+    policy, _ = load_policy(summary["checkpoint"])
+    c = policy.config
+    actor = FlowPolicyActor(policy, noise="fixed")
+    assert actor.in_keys == ["observation", "pixels"]
+    assert (c.chunk_length, c.executed) == (16, 8)  # the env's chunking
+    td = rgb_env.reset()
+    assert td["pixels"].shape[-3:] == (128, 128, 3)  # the camera; the actor resizes
+    td = actor(td)
+    assert td["action"].shape == (c.chunk_length, c.action_dim)
+    assert td["llmd_features"].shape == (c.chunk_length, c.width)
+    want = policy.last_layer_features(
+        td["observation"][None], resize_pixels(td["pixels"], IMAGE)[None]
+    )[0]
+    torch.testing.assert_close(td["llmd_features"], want)
+    nxt = rgb_env.step(td)["next"]
+    assert nxt["pixels"].dtype == torch.uint8 and nxt["chunk_ee_pos"].shape == (16, 3)
+    with pytest.raises(KeyError, match="obs_mode='rgb'"):
+        actor(TensorDict({"observation": td["observation"]}, []))
