@@ -292,8 +292,17 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
             makers[0], actor, frames_per_batch=queries, total_frames=total, **quiet
         )
     else:
+        from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        # The policy never changes during collection; atomic=True (TorchRL's coming default)
+        # gives each worker its own copy of the weights and silences the FutureWarning.
         collector = MultiSyncCollector(
-            makers, actor, frames_per_batch=w * queries, total_frames=total, **quiet
+            makers,
+            actor,
+            frames_per_batch=w * queries,
+            total_frames=total,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
+            **quiet,
         )
     bar = tqdm(
         total=len(todo), desc=f"collect {spec.name}/{cfg.suite}", unit="ep", disable=not progress
