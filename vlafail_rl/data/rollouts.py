@@ -234,6 +234,11 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     spec = get_task(cfg.task)
     get_suite(cfg.task, cfg.suite)
     policy, meta = load_policy(cfg.ckpt)
+    if policy.config.image_size:
+        raise ValueError(
+            f"{cfg.ckpt} is an RGB policy (image_size={policy.config.image_size}); scored "
+            "collection supports state-observation policies only for now"
+        )
     out = Path(cfg.out)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     c = policy.config
