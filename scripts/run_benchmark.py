@@ -23,6 +23,7 @@ from pathlib import Path
 import tyro
 
 from vlafail_rl.pipeline import PRESETS, PipelineConfig, run_pipeline
+from vlafail_rl.pipeline.run import report_from_cache
 
 
 @dataclass
@@ -34,6 +35,9 @@ class Args:
     """Run the overhead benchmark first (skipped when its result exists in the run dir)."""
     command: str = "scripts/run_benchmark.py"
     """How this run was invoked (written into docs/results.md)."""
+    report_only: bool = False
+    """Only rebuild the report from the run's finished stages (tasks not finished are left
+    out and named) and publish it."""
 
 
 def publish(report_md: Path, docs: Path, command: str) -> Path:
@@ -60,7 +64,12 @@ def main(argv: list[str] | None = None) -> dict:
         from benchmarks import bench_overhead
 
         bench_overhead.main(["--out", str(cfg.run_dir)])
-    result = run_pipeline(cfg)
+    if args.report_only:
+        result = report_from_cache(cfg.run_dir, cfg.tasks, figures=cfg.figures)
+        if result["missing"]:
+            print(f"Not finished (left out): {', '.join(result['missing'])}")
+    else:
+        result = run_pipeline(cfg)
     report = Path(result["report"]["markdown"])
     docs = publish(report, args.docs, args.command)
     print(f"Report: {report}\nPublished: {docs}")

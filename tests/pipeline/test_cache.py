@@ -18,13 +18,13 @@ def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
         return {"n": len(calls)}
 
     cache = StageCache(tmp_path)
-    assert cache.run("s", {"a": 1}, fn) == {"n": 1}
+    assert cache.run("s", {"a": 1}, fn) == {"n": 1, "key": digest({"a": 1})}
     mtime = (tmp_path / "s" / "out.txt").stat().st_mtime_ns
-    assert cache.run("s", {"a": 1}, fn) == {"n": 1}
+    assert cache.run("s", {"a": 1}, fn) == {"n": 1, "key": digest({"a": 1})}
     assert len(calls) == 1 and (tmp_path / "s" / "out.txt").stat().st_mtime_ns == mtime
     # changed inputs clear the stage directory, then recompute
     (tmp_path / "s" / "stale.txt").write_text("old")
-    assert cache.run("s", {"a": 2}, fn) == {"n": 2}
+    assert cache.run("s", {"a": 2}, fn)["n"] == 2
     assert not (tmp_path / "s" / "stale.txt").exists()
     assert cache.events == [("s", "ran"), ("s", "skipped"), ("s", "ran")]
     doc = json.loads((tmp_path / "s" / "stage.json").read_text())

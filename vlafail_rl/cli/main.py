@@ -38,6 +38,9 @@ Command = (
         tyro.conf.subcommand("evaluate", description=evaluate.Evaluate.__doc__),
     ]
     | pipeline.PipelineCommand
+    | Annotated[
+        pipeline.Report, tyro.conf.subcommand("report", description=pipeline.Report.__doc__)
+    ]
 )
 
 _RUNNERS = {
@@ -51,6 +54,7 @@ _RUNNERS = {
     collect.Score: collect.main_score,
     evaluate.Evaluate: evaluate.main,
     PipelineConfig: pipeline.main,
+    pipeline.Report: pipeline.main_report,
 }
 
 

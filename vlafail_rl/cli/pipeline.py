@@ -7,6 +7,8 @@ e.g. ``vlafail pipeline quick --tasks PushCube --seeds 3``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated
 
 import tyro
@@ -34,3 +36,38 @@ def main(cmd: PipelineConfig) -> None:
     print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")
     if result["wandb_sync"]:
         print(f"W&B (offline): {result['wandb_sync']}")
+
+
+@dataclass
+class Report:
+    """Rebuild the report of a pipeline run from its finished stages (computes nothing)."""
+
+    run_dir: Path
+    """The pipeline's run directory."""
+    tasks: tuple[str, ...] = (
+        "PickCube",
+        "PushCube",
+        "PullCube",
+        "StackCube",
+        "LiftPegUpright",
+        "PegInsertionSide",
+    )
+    """Tasks to include (those not finished are named and left out)."""
+    out: Path | None = None
+    """Report directory (default: <run_dir>/report)."""
+    figures: bool = True
+
+
+def main_report(cmd: Report) -> None:
+    import json
+
+    from vlafail_rl.pipeline.run import report_from_cache
+    from vlafail_rl.report.tables import main_tables
+
+    result = report_from_cache(cmd.run_dir, cmd.tasks, cmd.out, cmd.figures)
+    docs = [json.loads(Path(r["metrics"]["path"]).read_text()) for r in result["runs"]]
+    for table in main_tables(docs):
+        print(table.to_markdown() + "\n")
+    if result["missing"]:
+        print(f"Not finished (left out): {', '.join(result['missing'])}")
+    print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")

@@ -1,7 +1,11 @@
 """Stage caching: a stage reruns only when its inputs changed.
 
 Each stage owns a directory holding ``stage.json``: the digest of the stage's inputs (its
-config values and the digests of the stages it reads), whether it finished, and its result.
+config values and the keys of the stages it reads), whether it finished, and its result.
+The result carries that digest as ``"key"``: downstream stages depend on an upstream stage's
+*key* (its recipe), not on the bytes it wrote, so recomputing a stage whose float results
+differ in the last bit (BLAS kernels are not bitwise reproducible across processes) does not
+invalidate everything after it.
 A stage whose digest matches and that finished is skipped; one that was interrupted with the
 same inputs is rerun in place (collections and demo generation resume, so finished work is
 kept); one whose inputs changed has its directory cleared first.
@@ -46,10 +50,10 @@ class StageCache:
     Example:
         >>> import tempfile
         >>> cache = StageCache(Path(tempfile.mkdtemp()))
-        >>> cache.run("square", {"x": 3}, lambda d: {"y": 9})
-        {'y': 9}
-        >>> cache.run("square", {"x": 3}, lambda d: {"y": -1})  # cached
-        {'y': 9}
+        >>> cache.run("square", {"x": 3}, lambda d: {"y": 9})["y"]
+        9
+        >>> cache.run("square", {"x": 3}, lambda d: {"y": -1})["y"]  # cached
+        9
         >>> cache.events
         [('square', 'ran'), ('square', 'skipped')]
     """
@@ -65,8 +69,8 @@ class StageCache:
     ) -> dict[str, Any]:
         """The result of stage ``name``: cached if ``inputs`` are unchanged, else ``fn(dir)``.
 
-        ``fn`` receives the stage directory and returns a JSON-able result (which should
-        carry a ``digest`` of its output when later stages depend on it).
+        ``fn`` receives the stage directory and returns a JSON-able dict; the stage's input
+        digest is added to it as ``"key"`` for later stages to depend on.
         """
         d = self.stage_dir(name)
         marker = d / "stage.json"
@@ -86,7 +90,7 @@ class StageCache:
         d.mkdir(parents=True, exist_ok=True)
         marker.write_text(json.dumps({"key": key, "inputs": inputs, "done": False}, default=str))
         start = time.perf_counter()
-        result = fn(d)
+        result = {**fn(d), "key": key}
         seconds = time.perf_counter() - start
         doc = {"key": key, "inputs": inputs, "done": True, "seconds": seconds, "result": result}
         tmp = marker.with_name("stage.json.tmp")

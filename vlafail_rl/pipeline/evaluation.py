@@ -21,7 +21,7 @@ from vlafail_rl.cli.common import json_dumps
 from vlafail_rl.detectors import rank_fusion
 from vlafail_rl.metrics.confidence import seed_confidence_interval
 from vlafail_rl.metrics.summary import evaluate_detectors
-from vlafail_rl.pipeline.cache import StageCache, file_digest
+from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 
 __all__ = ["MAIN_ORDER", "aggregate_seeds", "evaluate_scores", "evaluate_stage"]
@@ -105,7 +105,7 @@ def evaluate_stage(
     from vlafail_rl.pipeline.stages import load_scores
 
     inputs = {
-        "scores": [s["digest"] for s in scores],
+        "scores": [s["key"] for s in scores],
         "alpha": cfg.alpha,
         "calibration_sizes": list(cfg.calibration_sizes),
     }
@@ -151,7 +151,7 @@ def evaluate_stage(
         }
         path = d / "metrics.json"
         path.write_text(json_dumps(doc) + "\n")
-        return {"path": str(path), "digest": file_digest(path)}
+        return {"path": str(path)}
 
     return cache.run("evaluate", inputs, make)
 

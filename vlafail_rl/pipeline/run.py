@@ -12,7 +12,7 @@ from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages import run_task
 
-__all__ = ["run_pipeline"]
+__all__ = ["load_task_results", "report_from_cache", "run_pipeline"]
 
 logger = logging.getLogger(__name__)
 
@@ -55,8 +55,7 @@ def run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
     cache = StageCache(cfg.run_dir)
     overhead = cfg.run_dir / "overhead.json"
     inputs = {
-        "metrics": [r["metrics"]["digest"] for r in runs],
-        "scores": [r["scores"][0]["digest"] for r in runs],
+        "metrics": [r["metrics"]["key"] for r in runs],
         "figures": cfg.figures,
         "alpha": cfg.alpha,
         "overhead": overhead.read_text() if overhead.is_file() else None,
@@ -86,3 +85,78 @@ def run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
     elif (cfg.run_dir / "wandb_sync.txt").is_file():
         sync = (cfg.run_dir / "wandb_sync.txt").read_text().strip() or None
     return {"runs": runs, "report": report, "events": events, "wandb_sync": sync}
+
+
+def _stage_result(d: Path) -> dict[str, Any] | None:
+    marker = d / "stage.json"
+    if not marker.is_file():
+        return None
+    doc = json.loads(marker.read_text())
+    return doc["result"] if doc.get("done") else None
+
+
+def load_task_results(run_dir: Path, task: str) -> dict[str, Any] | None:
+    """A task's finished stage results as :func:`run_task` returns them (None if unfinished).
+
+    Reads only ``stage.json`` files: nothing is computed. Run directories written before the
+    LLMD fit was split into one stage per seed (a single ``llmd`` stage) are read too.
+    """
+    root = Path(run_dir) / task
+    metrics = _stage_result(root / "evaluate")
+    if metrics is None:
+        return None
+    llmd: dict[str, Any] = {}
+    for d in sorted(root.glob("llmd-*")):
+        res = _stage_result(d)
+        if res is not None:
+            llmd[d.name.removeprefix("llmd-")] = res
+    if not llmd and (old := _stage_result(root / "llmd")) is not None:
+        llmd = {k: v for k, v in old.items() if isinstance(v, dict)}
+    scores = []
+    for k in range(len(list(root.glob("scores-seed*")))):
+        res = _stage_result(root / f"scores-seed{k}")
+        if res is None:
+            break
+        scores.append(res)
+    return {
+        "task": task,
+        "train": _stage_result(root / "train") or {},
+        "thresholds": _stage_result(root / "thresholds"),
+        "llmd": llmd,
+        "tests": [r for d in sorted(root.glob("rollouts-test-*")) if (r := _stage_result(d))],
+        "scores": scores,
+        "metrics": metrics,
+        "events": [],
+    }
+
+
+def report_from_cache(
+    run_dir: Path,
+    tasks: tuple[str, ...],
+    out: Path | None = None,
+    figures: bool = True,
+) -> dict[str, Any]:
+    """Rebuilds the report from the finished tasks of a run directory (computes nothing).
+
+    Each task keeps the seeds it was run with. Tasks without a finished ``evaluate`` stage
+    are left out and named in the result.
+    """
+    from vlafail_rl.report.build import build_report
+
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    config = json.loads(config_path.read_text()) if config_path.is_file() else {"alpha": 0.05}
+    runs, missing = [], []
+    for task in tasks:
+        r = load_task_results(run_dir, task)
+        (runs if r is not None else missing).append(r if r is not None else task)
+    if not runs:
+        raise FileNotFoundError(f"no finished task in {run_dir} (looked for {', '.join(tasks)})")
+    config = {
+        **config,
+        "tasks": [r["task"] for r in runs],
+        "seeds_per_task": {r["task"]: len(r["scores"]) for r in runs},
+    }
+    extra = [s for s in [_overhead_section(run_dir / "overhead.json")] if s is not None]
+    paths = build_report(out or run_dir / "report", runs, config, figures, extra)
+    return {"runs": runs, "report": {k: str(v) for k, v in paths.items()}, "missing": missing}

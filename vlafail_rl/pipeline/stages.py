@@ -93,7 +93,7 @@ def _train_stage(
         return cache.run("train", inputs, lambda d: result)
     inputs = {
         "task": task,
-        "dataset": demos["dataset"],
+        "demos": demos["key"],
         "steps": cfg.train_steps,
         "batch_size": cfg.batch_size,
         "lr": cfg.lr,
@@ -129,33 +129,35 @@ def _llmd_stage(
     trained: dict[str, Any],
     cache: StageCache,
 ) -> dict[str, Any]:
+    """One cached fit per ``a0*`` seed (``llmd-seed<k>``) and the global ablation."""
     from vlafail_rl.data.demos import load_dataset
     from vlafail_rl.policies import load_policy
     from vlafail_rl.training import fit_llmd
 
-    inputs = {
-        "fingerprint": trained["fingerprint"],
-        "dataset": demos["dataset"],
-        "lam": cfg.lam,
-        "seeds": cfg.seeds,
-        "global": cfg.ablations,
-    }
-
-    def make(d: Path) -> dict[str, Any]:
-        policy, meta = load_policy(trained["checkpoint"])
-        data, _ = load_dataset(demos["path"])
-        obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
-        out: dict[str, Any] = {"num_samples": int(obs.shape[0])}
-        fits = [(s, True) for s in range(cfg.seeds)] + ([(0, False)] if cfg.ablations else [])
-        for s, token_wise in fits:
-            p = policy.with_noise_seed(policy.config.noise_seed + s) if s else policy
+    def fit(offset: int, token_wise: bool):
+        def make(d: Path) -> dict[str, Any]:
+            policy, meta = load_policy(trained["checkpoint"])
+            data, _ = load_dataset(demos["path"])
+            obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
+            p = policy.with_noise_seed(policy.config.noise_seed + offset) if offset else policy
             stats = fit_llmd(p, obs, meta["fingerprint"], cfg.lam, token_wise, progress=True)
-            name = f"seed{s}" if token_wise else "global"
-            path = stats.save(d / f"llmd_{name}.safetensors")
-            out[name] = {"path": str(path), "digest": file_digest(path)}
-        return out
+            path = stats.save(d / "llmd_stats.safetensors")
+            return {"path": str(path), "num_samples": int(obs.shape[0])}
 
-    return cache.run("llmd", inputs, make)
+        return make
+
+    base = {"train": trained["key"], "demos": demos["key"], "lam": cfg.lam}
+    out = {
+        f"seed{s}": cache.run(
+            f"llmd-seed{s}", {**base, "noise_offset": s, "token_wise": True}, fit(s, True)
+        )
+        for s in range(cfg.seeds)
+    }
+    if cfg.ablations:
+        out["global"] = cache.run(
+            "llmd-global", {**base, "noise_offset": 0, "token_wise": False}, fit(0, False)
+        )
+    return out
 
 
 def _collect_stage(
@@ -177,9 +179,9 @@ def _collect_stage(
         "suite": suite,
         "episodes": episodes,
         "base_seed": base_seed,
-        "fingerprint": trained["fingerprint"],
-        "stats": llmd["seed0"]["digest"],
-        "thresholds": None if thresholds is None else thresholds["digest"],
+        "train": trained["key"],
+        "stats": llmd["seed0"]["key"],
+        "thresholds": None if thresholds is None else thresholds["key"],
         "v_min": cfg.v_min,
         "ema": cfg.ema,
     }
@@ -200,7 +202,7 @@ def _collect_stage(
                 ema=cfg.ema,
             )
         )
-        return {"path": str(d), "digest": _collection_digest(d), "suite": suite}
+        return {"path": str(d), "files": _collection_digest(d), "suite": suite}
 
     return cache.run(name, inputs, make)
 
@@ -217,7 +219,7 @@ def _thresholds_stage(
 ) -> dict[str, Any]:
     from vlafail_rl.calibration import calibrate
 
-    inputs = {"calibration": calib["digest"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
+    inputs = {"calibration": calib["key"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
 
     def make(d: Path) -> dict[str, Any]:
         good = _calibration_episodes(cfg, calib["path"])
@@ -228,7 +230,7 @@ def _thresholds_stage(
             )
         scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
         path = calibrate(scores, cfg.alpha).save(d / "thresholds.json")
-        return {"path": str(path), "digest": file_digest(path), "num_calibration": len(good)}
+        return {"path": str(path), "num_calibration": len(good)}
 
     return cache.run("thresholds", inputs, make)
 
@@ -286,11 +288,11 @@ def _scores_stage(
 
     inputs = {
         "seed": seed,
-        "calibration": calib["digest"],
+        "calibration": calib["key"],
         "n_calibration": max(cfg.calibration_sizes),
-        "tests": [t["digest"] for t in tests],
-        "llmd": llmd[f"seed{seed}"]["digest"],
-        "global": llmd["global"]["digest"] if cfg.ablations and seed == 0 else None,
+        "tests": [t["key"] for t in tests],
+        "llmd": llmd[f"seed{seed}"]["key"],
+        "global": llmd["global"]["key"] if cfg.ablations and seed == 0 else None,
         "baselines": list(cfg.baselines),
         "samples": cfg.samples,
         "ace_alpha": cfg.ace_alpha,
@@ -350,7 +352,7 @@ def _scores_stage(
             )
         path = d / "scores.safetensors"
         save_file(tensors, str(path), metadata={"episodes": json.dumps(meta)})
-        return {"path": str(path), "digest": file_digest(path), "episodes": len(meta)}
+        return {"path": str(path), "episodes": len(meta)}
 
     return cache.run(f"scores-seed{seed}", inputs, make)
 
