@@ -83,7 +83,7 @@ class StageCache:
             if doc.get("key") == key and doc.get("done"):
                 logger.info("stage %s: inputs unchanged, skipped", name)
                 self.events.append((name, "skipped"))
-                return doc["result"]
+                return {**doc["result"], "key": key}
             if doc.get("key") != key:
                 logger.info("stage %s: inputs changed, recomputing from scratch", name)
                 shutil.rmtree(d)
