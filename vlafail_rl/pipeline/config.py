@@ -132,9 +132,11 @@ PRESETS: dict[str, PipelineConfig] = {
     # `make demo`: PickCube end to end in minutes on a 2-core machine.
     "quick": PipelineConfig(
         run_dir=Path("runs/pipeline/quick"),
-        demos=40,
+        # 40 demos / 1500 steps gave 10% ID success (too few successes to calibrate);
+        # 150 / 3000 gives 86%. 100 / 2500 keeps the run within minutes.
+        demos=100,
         demo_workers=2,
-        train_steps=1500,
+        train_steps=2500,
         train_eval_episodes=10,
         calibration_rollouts=30,
         calibration_sizes=(20,),
