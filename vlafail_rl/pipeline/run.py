@@ -27,6 +27,21 @@ def _overhead_section(path: Path) -> tuple[str, list[Any]] | None:
         f"({doc.get('torch_threads', '?')} torch threads).",
         doc.get("markdown", ""),
     ]
+    ratios = doc.get("ratios", {})
+    if ratios:
+        fail = {k: r["FAIL"] for k, r in ratios.items() if "FAIL" in r}
+        base = {
+            k: min(v for m, v in r.items() if m.split()[0] in ("ACE", "STAC", "Diff"))
+            for k, r in ratios.items()
+        }
+        items.append(
+            "- FAIL per query: "
+            + ", ".join(f"{v:.3f}x raw at {k}" for k, v in fail.items())
+            + f" (aim: <= 1.05x): {'met' if all(v <= 1.05 for v in fail.values()) else 'not met'}."
+            + "\n- Cheapest 32-sample baseline: "
+            + ", ".join(f"{v:.2f}x raw at {k}" for k, v in base.items())
+            + f" (aim: >= 10x): {'met' if all(v >= 10 for v in base.values()) else 'not met'}."
+        )
     png = path.with_suffix(".png")
     if png.is_file():
         items.append(("Per-query cost relative to raw sampling (log scale)", png))
