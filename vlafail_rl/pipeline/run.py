@@ -24,7 +24,7 @@ def _overhead_section(path: Path) -> tuple[str, list[Any]] | None:
     doc = json.loads(path.read_text())
     items: list[Any] = [
         "Per-query wall time as a ratio to raw sampling, measured side by side in one run "
-        f"({doc.get('torch_threads', '?')} torch threads).",
+        f"(torch threads: {doc.get('torch_threads', '?')}).",
         doc.get("markdown", ""),
     ]
     ratios = doc.get("ratios", {})
