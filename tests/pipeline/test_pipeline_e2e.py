@@ -63,7 +63,9 @@ def test_every_stage_runs_and_the_report_holds_real_results(first):
     for stage in (
         "demos",
         "train",
-        "llmd",
+        "llmd-seed0",
+        "llmd-seed1",
+        "llmd-global",
         "rollouts-calibration",
         "thresholds",
         "rollouts-test-id",
