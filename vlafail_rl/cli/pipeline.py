@@ -13,6 +13,7 @@ from typing import Annotated
 
 import tyro
 
+from vlafail_rl.envs.registry import TASKS
 from vlafail_rl.pipeline import PRESETS, PipelineConfig, run_pipeline
 
 PipelineCommand = Annotated[
@@ -44,14 +45,7 @@ class Report:
 
     run_dir: Path
     """The pipeline's run directory."""
-    tasks: tuple[str, ...] = (
-        "PickCube",
-        "PushCube",
-        "PullCube",
-        "StackCube",
-        "LiftPegUpright",
-        "PegInsertionSide",
-    )
+    tasks: tuple[str, ...] = tuple(TASKS)
     """Tasks to include (those not finished are named and left out)."""
     out: Path | None = None
     """Report directory (default: <run_dir>/report)."""
