@@ -147,7 +147,7 @@ PRESETS: dict[str, PipelineConfig] = {
     # The full benchmark of docs/results.md: all six tasks, three seeds. Sized for about an
     # hour of a 2-core machine: 60 calibration rollouts (settings n = 20 and 50 rather than
     # the paper's 20 and 100: the baselines' 32-sample replay dominates the cost) and 12 test
-    # rollouts per suite (9-10 suites, so 108-120 test episodes per task).
+    # rollouts per suite (8-9 suites, so 96-108 test episodes per task).
     "full": PipelineConfig(
         tasks=(
             "PickCube",
