@@ -20,21 +20,6 @@ from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer,
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    cfg = FlowPolicyConfig(obs_dim=42, action_dim=4, width=32, depth=1, heads=2)
-    norm = Normalizer.fit(torch.randn(64, 42), torch.randn(64, 4) * 0.3)
-    policy = ChunkedFlowPolicy(cfg, norm).eval()
-    fp = save_policy(policy, root / "ckpt")
-    stats = LLMDStatistics.fit(
-        [policy.last_layer_features(torch.randn(256, 42))], checkpoint_fingerprint=fp
-    )
-    stats.save(root / "stats.safetensors")
-    return root / "ckpt", root / "stats.safetensors"
-
-
 def test_collect_stores_complete_scored_episodes(ckpt, tmp_path):
     path, stats = ckpt
     cfg = CollectConfig(ckpt=path, stats=stats, episodes=3, workers=2, out=tmp_path / "r")

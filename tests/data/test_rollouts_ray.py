@@ -6,26 +6,8 @@ import pytest
 import torch
 
 from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, episode_seed, load_rollouts
-from vlafail_rl.detectors import LLMDStatistics
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-    # The same tiny untrained policy and statistics as tests/data/test_rollouts.py.
-    root = tmp_path_factory.mktemp("ckpt")
-    torch.manual_seed(0)
-    cfg = FlowPolicyConfig(obs_dim=42, action_dim=4, width=32, depth=1, heads=2)
-    norm = Normalizer.fit(torch.randn(64, 42), torch.randn(64, 4) * 0.3)
-    policy = ChunkedFlowPolicy(cfg, norm).eval()
-    fp = save_policy(policy, root / "ckpt")
-    stats = LLMDStatistics.fit(
-        [policy.last_layer_features(torch.randn(256, 42))], checkpoint_fingerprint=fp
-    )
-    stats.save(root / "stats.safetensors")
-    return root / "ckpt", root / "stats.safetensors"
 
 
 def test_bad_backend_is_a_clear_error(ckpt):

@@ -8,7 +8,6 @@ the ID test rollouts and every OOD suite's; an episode's label is failure at the
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -154,7 +153,3 @@ def evaluate_stage(
         return {"path": str(path)}
 
     return cache.run("evaluate", inputs, make)
-
-
-def load_metrics(path: str | Path) -> dict[str, Any]:
-    return json.loads(Path(path).read_text())

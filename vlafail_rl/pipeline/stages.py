@@ -31,13 +31,6 @@ __all__ = ["TaskScores", "load_scores", "run_task"]
 logger = logging.getLogger(__name__)
 
 
-def _collection_digest(path: Path) -> str:
-    from vlafail_rl.pipeline.cache import digest
-
-    files = sorted((path / "episodes").glob("ep_*.safetensors"))
-    return digest([(f.name, f.stat().st_size, file_digest(f)) for f in files])
-
-
 def _suites(cfg: PipelineConfig, task: str) -> list[str]:
     from vlafail_rl.envs import list_suites
 
@@ -202,7 +195,7 @@ def _collect_stage(
                 ema=cfg.ema,
             )
         )
-        return {"path": str(d), "files": _collection_digest(d), "suite": suite}
+        return {"path": str(d), "suite": suite}
 
     return cache.run(name, inputs, make)
 
