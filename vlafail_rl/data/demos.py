@@ -559,23 +559,47 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
 
 
 def load_dataset(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
-    """Loads a demo dataset: the memory-mapped TensorDict and its ``dataset.json``.
+    """Loads a demo dataset, as untrusted files: its ``dataset.json`` and its data.
+
+    The data are mapped copy-on-write, never unpickled and never writable (see
+    :func:`vlafail_rl.data.memmap.load_memmap_readonly`); every data file's size is checked
+    against its recorded shape, and the episode count and dimensions against ``dataset.json``.
 
     Raises:
         FileNotFoundError: if the directory holds no dataset.
-        ValueError: if it is not a vlafail demo dataset.
+        ValueError: naming the file, if it is not a valid vlafail demo dataset.
     """
+    from vlafail_rl._io import read_json
+    from vlafail_rl.data.memmap import load_memmap_readonly
+
     path = Path(path)
     meta_path = path / "dataset.json"
     if not meta_path.is_file() or not (path / "data").is_dir():
         raise FileNotFoundError(f"no demo dataset in {path} (expected dataset.json and data/)")
-    doc = json.loads(meta_path.read_text())
+    doc = read_json(meta_path, "dataset file")
     if doc.get("format") != DATASET_FORMAT:
-        raise ValueError(f"{path} is not a vlafail demo dataset")
-    data = TensorDict.load_memmap(path / "data")
-    if data.batch_size[0] != doc["num_episodes"]:
         raise ValueError(
-            f"{path}: dataset.json lists {doc['num_episodes']} episodes but data/ holds "
-            f"{data.batch_size[0]}"
+            f"{meta_path} is not a vlafail demo dataset (format {doc.get('format')!r})"
         )
+    fields = {"num_episodes": int, "obs_dim": int, "action_dim": int, "horizon": int}
+    for key, kind in fields.items():
+        if not isinstance(doc.get(key), kind) or doc[key] < 1:
+            raise ValueError(f"{meta_path}: {key} must be a positive integer, got {doc.get(key)!r}")
+    obs_mode = doc.get("obs_mode", "state")
+    if obs_mode not in OBS_MODES:
+        raise ValueError(f"{meta_path}: obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+    keys = {*_STEP_KEYS, "seed", "episode_id", "demo_length"}
+    if obs_mode == "rgb":
+        keys.add("pixels")
+    data = load_memmap_readonly(path / "data", keys=keys)
+    expected = {
+        "obs": (doc["num_episodes"], doc["horizon"], doc["obs_dim"]),
+        "action": (doc["num_episodes"], doc["horizon"], doc["action_dim"]),
+    }
+    for key, shape in expected.items():
+        if tuple(data[key].shape) != shape:
+            raise ValueError(
+                f"{path / 'data'}: {key} has shape {tuple(data[key].shape)}, but {meta_path} "
+                f"says (episodes, horizon, dim) = {shape}"
+            )
     return data, doc
