@@ -8,7 +8,13 @@ import math
 import numpy as np
 import pytest
 
-from vlafail_rl.calibration import ThresholdSet, calibrate, conformal_rank, conformal_threshold
+from vlafail_rl.calibration import (
+    ThresholdSet,
+    calibrate,
+    conformal_rank,
+    conformal_threshold,
+    min_calibration_size,
+)
 
 
 def brute_force_threshold(episodes, alpha):
@@ -82,12 +88,17 @@ def test_thresholds_file_round_trip(tmp_path):
         alpha_split="bonferroni",
     )
     assert ts.detectors["llmd"].alpha == 0.25 and ts.detectors["ace"].alpha == 0.5
-    path = ts.save(tmp_path / "thresholds.json")
+    with pytest.raises(ValueError, match="needs at least 3 successful ones"):
+        ts.save(tmp_path / "thresholds.json")  # an infinite threshold never alarms
+    assert not (tmp_path / "thresholds.json").exists()
+    path = ts.save(tmp_path / "thresholds.json", allow_infinite=True)
     doc = json.loads(path.read_text())
     assert doc["alpha"] == 0.5 and doc["n"] == 2 and doc["version"] == 1
     assert doc["fail"]["members"] == ["llmd", "acc"]
     assert doc["detectors"]["llmd"]["threshold"] is None  # k* = 3 > n = 2: inf
-    loaded = ThresholdSet.load(path, require=["llmd", "acc"])
+    with pytest.raises(ValueError, match="is infinite, so it never alarms: 2 calibration"):
+        ThresholdSet.load(path)
+    loaded = ThresholdSet.load(path, require=["llmd", "acc"], allow_infinite=True)
     assert loaded["llmd"] == math.inf and loaded["ace"] == ts["ace"]
     assert loaded.alpha_split == "bonferroni"
 
@@ -129,3 +140,40 @@ def test_calibrate_rejects_unequal_episode_sets_and_nan():
         calibrate({"llmd": [[1.0]], "acc": [[0.1], [0.2]]})
     with pytest.raises(ValueError, match="non-finite"):
         conformal_threshold([[1.0, math.nan]])
+
+
+def test_min_calibration_size_matches_the_brute_force_rank():
+    for alpha in (0.01, 0.05, 0.1, 0.2, 0.25, 0.3, 0.5, 0.9):
+        brute = next(n for n in range(1, 10_000) if conformal_rank(n, alpha) <= n)
+        assert min_calibration_size(alpha) == brute, alpha
+    assert min_calibration_size(0.05) == 19
+
+
+@pytest.mark.parametrize(
+    ("value", "match"),
+    [("NaN", "is NaN"), ("-1.5", "is negative"), ("1e999", "is infinite")],
+)
+def test_thresholds_file_with_a_non_finite_or_negative_value_is_refused(tmp_path, value, match):
+    path = calibrate({"llmd": [[1.0]], "acc": [[0.1]]}, alpha=0.5).save(tmp_path / "t.json")
+    text = path.read_text().replace('"threshold": 1.0', f'"threshold": {value}')
+    path.write_text(text)
+    with pytest.raises(ValueError, match=match) as err:
+        ThresholdSet.load(path)
+    assert str(path) in str(err.value)
+
+
+def test_thresholds_bound_to_other_statistics_or_acc_settings_are_refused(tmp_path):
+    ts = calibrate({"llmd": [[1.0]], "acc": [[0.1]]}, alpha=0.5)
+    bound = {"checkpoint": "aa11", "llmd_stats": "bb22", "acc": {"v_min": 0.001, "ema": 0.9}}
+    ts = ThresholdSet(ts.detectors, ts.alpha, fail_members=ts.fail_members, bound_to=bound)
+    path = ts.save(tmp_path / "t.json")
+    assert ThresholdSet.load(path, expected=bound).bound_to == bound
+    with pytest.raises(ValueError, match="llmd_stats='bb22', not 'cc33'") as err:
+        ThresholdSet.load(path, expected={**bound, "llmd_stats": "cc33"})
+    assert str(path) in str(err.value)
+    other_acc = {**bound, "acc": {"v_min": 0.02, "ema": 0.9}}
+    with pytest.raises(ValueError, match="calibrated for acc="):
+        ThresholdSet.load(path, expected=other_acc)
+    unbound = calibrate({"llmd": [[1.0]], "acc": [[0.1]]}, alpha=0.5).save(tmp_path / "u.json")
+    with pytest.raises(ValueError, match="checkpoint=None, not 'aa11'"):
+        ThresholdSet.load(unbound, expected=bound)

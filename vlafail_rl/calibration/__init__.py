@@ -11,6 +11,7 @@ from vlafail_rl.calibration.conformal import (
     calibrate,
     conformal_rank,
     conformal_threshold,
+    min_calibration_size,
 )
 
 __all__ = [
@@ -19,4 +20,5 @@ __all__ = [
     "calibrate",
     "conformal_rank",
     "conformal_threshold",
+    "min_calibration_size",
 ]

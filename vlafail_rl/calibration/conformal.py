@@ -33,6 +33,7 @@ __all__ = [
     "calibrate",
     "conformal_rank",
     "conformal_threshold",
+    "min_calibration_size",
 ]
 
 THRESHOLDS_FORMAT = "vlafail-thresholds"
@@ -56,6 +57,23 @@ def conformal_rank(n: int, alpha: float) -> int:
 
     a = Fraction(repr(alpha))  # 0.05 -> 1/20 exactly, not the nearest binary double
     return math.ceil((n + 1) * (1 - a))
+
+
+def min_calibration_size(alpha: float) -> int:
+    """The fewest calibration episodes for which the threshold at ``alpha`` is finite.
+
+    ``k* <= n`` holds from ``n = ceil((1 - alpha) / alpha)`` on (19 at ``alpha = 0.05``, 9 at
+    0.1); with fewer episodes the threshold is infinite and never alarms.
+
+    Example:
+        >>> min_calibration_size(0.05), min_calibration_size(0.1), min_calibration_size(0.5)
+        (19, 9, 1)
+    """
+    alpha = _check_alpha(alpha)
+    from fractions import Fraction
+
+    a = Fraction(repr(alpha))
+    return max(1, math.ceil((1 - a) / a))
 
 
 def conformal_threshold(calibration_scores: Any, alpha: float = 0.05) -> float:
@@ -117,6 +135,31 @@ class ThresholdSet:
     alpha_split: Literal["none", "bonferroni"] = "none"
     fail_members: tuple[str, ...] = ()
     extra: Mapping[str, Any] = field(default_factory=dict)
+    bound_to: Mapping[str, Any] = field(default_factory=dict)
+    """What the thresholds are valid for (checkpoint fingerprint, LLMD statistics digest,
+    ACC settings, ...): scores computed otherwise are on another scale."""
+
+    def check_binding(self, expected: Mapping[str, Any], source: object = "the thresholds") -> None:
+        """Raises a ValueError naming every entry of ``expected`` these thresholds differ in.
+
+        Example:
+            >>> ts = ThresholdSet({}, 0.05, bound_to={"checkpoint": "ab12", "acc": {"v_min": 1}})
+            >>> ts.check_binding({"checkpoint": "ab12"})
+            >>> ts.check_binding({"acc": {"v_min": 2}})  # doctest: +ELLIPSIS
+            Traceback (most recent call last):
+            ...
+            ValueError: the thresholds were calibrated for acc={'v_min': 1}, not {'v_min': 2}; ...
+        """
+        diffs = [
+            f"{key}={self.bound_to.get(key)!r}, not {value!r}"
+            for key, value in expected.items()
+            if _canonical(self.bound_to.get(key)) != _canonical(value)
+        ]
+        if diffs:
+            raise ValueError(
+                f"{source} were calibrated for {'; '.join(diffs)}; recalibrate with "
+                "`vlafail calibrate` on rollouts collected with these settings"
+            )
 
     def __getitem__(self, name: str) -> float:
         try:
@@ -135,12 +178,20 @@ class ThresholdSet:
                 f"{sorted(self.detectors)}"
             )
 
-    def save(self, path: str | Path) -> Path:
-        """Writes the JSON thresholds file (``null`` encodes an infinite threshold)."""
-        from vlafail_rl import __version__
+    def save(self, path: str | Path, allow_infinite: bool = False) -> Path:
+        """Writes the JSON thresholds file (``null`` encodes an infinite threshold).
 
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        Raises:
+            ValueError: for a NaN threshold, or an infinite one (too few calibration episodes
+                for its alpha: it would never alarm) unless ``allow_infinite``.
+        """
+        from vlafail_rl import __version__
+        from vlafail_rl._io import atomic_write_text
+
+        for d in self.detectors.values():
+            _check_threshold(
+                d.detector, d.threshold, d.alpha, allow_infinite, path, d.num_calibration
+            )
         doc = {
             "format": THRESHOLDS_FORMAT,
             "version": THRESHOLDS_VERSION,
@@ -153,28 +204,38 @@ class ThresholdSet:
             if self.fail_members
             else None,
             "extra": dict(self.extra),
+            "bound_to": dict(self.bound_to),
         }
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
-        tmp.replace(path)
-        return path
+        return atomic_write_text(path, json.dumps(doc, indent=2, allow_nan=False) + "\n")
 
     @classmethod
-    def load(cls, path: str | Path, require: tuple[str, ...] | list[str] = ()) -> ThresholdSet:
-        """Reads a thresholds file; ``require`` names detectors that must be present.
+    def load(
+        cls,
+        path: str | Path,
+        require: tuple[str, ...] | list[str] = (),
+        expected: Mapping[str, Any] | None = None,
+        allow_infinite: bool = False,
+    ) -> ThresholdSet:
+        """Reads a thresholds file as untrusted input.
+
+        Args:
+            path: the JSON file.
+            require: detectors that must be present.
+            expected: if given, what the thresholds must be bound to (see
+                :meth:`check_binding`).
+            allow_infinite: accept ``null`` (infinite) thresholds, which never alarm.
 
         Raises:
             FileNotFoundError: if the file is missing.
-            ValueError: if it is not a valid thresholds file or lacks a required detector.
+            ValueError: naming the file, if it is not a valid thresholds file, holds a
+                non-finite or negative threshold, lacks a required detector or was calibrated
+                for something else than ``expected``.
         """
+        from vlafail_rl._io import read_json
+
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no thresholds file at {path}")
-        try:
-            doc = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise ValueError(f"{path} is not valid JSON: {err}") from None
-        if not isinstance(doc, dict) or doc.get("format") != THRESHOLDS_FORMAT:
+        doc = read_json(path, "thresholds file")
+        if doc.get("format") != THRESHOLDS_FORMAT:
             raise ValueError(f"{path} is not a vlafail thresholds file")
         if doc.get("version") != THRESHOLDS_VERSION:
             raise ValueError(
@@ -198,12 +259,49 @@ class ThresholdSet:
                 alpha_split=doc.get("alpha_split", "none"),
                 fail_members=tuple(fail.get("members", ())),
                 extra=doc.get("extra") or {},
+                bound_to=doc.get("bound_to") or {},
             )
-        except (KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{path} is malformed: {err!r}") from None
-        out.require(list(out.fail_members))
-        out.require(list(require))
+            _check_alpha(out.alpha)
+            for d in detectors.values():
+                _check_threshold(
+                    d.detector, d.threshold, d.alpha, allow_infinite, path, d.num_calibration
+                )
+            out.require(list(out.fail_members))
+            out.require(list(require))
+            if expected is not None:
+                out.check_binding(expected, path)
+        except (KeyError, TypeError, AttributeError) as err:
+            raise ValueError(f"thresholds file {path} is malformed: {err!r}") from None
+        except ValueError as err:
+            msg = str(err)
+            raise ValueError(
+                msg if str(path) in msg else f"thresholds file {path}: {msg}"
+            ) from None
         return out
+
+
+def _canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def _check_threshold(
+    name: str, value: float, alpha: float, allow_infinite: bool, source: object, n: int
+) -> None:
+    _check_alpha(alpha)
+    if math.isnan(value):
+        raise ValueError(f"{source}: the threshold of {name!r} is NaN")
+    if value < 0:
+        raise ValueError(
+            f"{source}: the threshold of {name!r} is negative ({value!r}); detector scores are "
+            "non-negative, so it would alarm at every step"
+        )
+    if math.isinf(value) and not allow_infinite:
+        need = min_calibration_size(alpha)
+        raise ValueError(
+            f"{source}: the threshold of {name!r} is infinite, so it never alarms: {n} "
+            f"calibration episode(s), but alpha={alpha:g} needs at least {need} successful ones; "
+            "collect more calibration rollouts or raise alpha"
+        )
 
 
 def calibrate(

@@ -18,11 +18,12 @@ time): a batched triangular solve ``z = L^{-1} (f - mu)`` per token and ``||z||^
 alternative ``method="whiten"`` multiplies by a precomputed ``L^{-1}`` instead; the tests show
 both agree to 1e-9 relative on covariances with condition number 1e8, and the benchmark shows
 the solve is the faster of the two on CPU (half the flops of a full matrix product).
-Binding definition: ``shared/spec/metrics.md``.
+Definitions: ``docs/method.md``.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from collections.abc import Iterable
@@ -185,6 +186,8 @@ class LLMDStatistics:
             raise ValueError(f"global statistics need one mean, got {self.mean.shape[0]}")
         self.mean = self.mean.to(torch.float64)
         self.covariance = self.covariance.to(torch.float64)
+        check_finite_tensor(self.mean, "the LLMD mean")
+        check_finite_tensor(self.covariance, "the LLMD covariance")
         f = self.feature_dim
         regularised = self.covariance + self.lam * torch.eye(f, dtype=torch.float64)
         chol, info = torch.linalg.cholesky_ex(regularised)
@@ -282,14 +285,26 @@ class LLMDStatistics:
             "checkpoint_fingerprint": self.checkpoint_fingerprint,
         }
 
+    def digest(self) -> str:
+        """A content digest (16 hex digits) of the statistics and what they were fitted for.
+
+        Thresholds calibrated on scores of these statistics record it, so that they are not
+        used with other statistics. Independent of the file and of the library version.
+        """
+        h = hashlib.sha256()
+        for t in (self.mean, self.covariance):
+            h.update(t.contiguous().numpy().tobytes())
+        meta = {k: v for k, v in self.metadata().items() if k != "library_version"}
+        h.update(json.dumps(meta, sort_keys=True).encode())
+        return h.hexdigest()[:16]
+
     def save(self, path: str | Path) -> Path:
         """Writes a safetensors file (tensors plus string metadata; loading runs no code)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
+        from vlafail_rl._io import atomic_write
+
         tensors = {"mean": self.mean.contiguous(), "covariance": self.covariance.contiguous()}
-        save_file(tensors, str(tmp), metadata=self.metadata())
-        tmp.replace(path)  # atomic: an interrupted save never leaves a half-written file
+        # atomic: an interrupted save never leaves a half-written file or a temporary behind
+        atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=self.metadata()))
         logger.info("saved LLMD statistics (%d samples) to %s", self.num_samples, path)
         return path
 
@@ -347,8 +362,8 @@ class LLMDStatistics:
                 noise_seed=json.loads(meta["noise_seed"]),
                 checkpoint_fingerprint=meta.get("checkpoint_fingerprint", ""),
             )
-        except (KeyError, json.JSONDecodeError) as err:
-            raise ValueError(f"{path} has incomplete metadata: {err}") from None
+        except (KeyError, TypeError, ValueError) as err:  # incl. JSON, NaN and Cholesky errors
+            raise ValueError(f"LLMD statistics {path} are invalid: {err}") from None
         stats.check_compatible(expected_fingerprint, expected_shape, expected_noise_seed, path)
         return stats
 

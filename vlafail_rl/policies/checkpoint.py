@@ -2,37 +2,50 @@
 
 A checkpoint directory holds ``model.safetensors`` (the weights, including the fixed prior
 noise ``a0*``), ``config.json`` (the :class:`FlowPolicyConfig` and training metadata) and
-``normalizer.safetensors``. Its *fingerprint* is the SHA-256 of the weights file (first 16 hex
-digits): LLMD statistics record it, and refuse to score features of another checkpoint.
+``normalizer.safetensors``. Its *fingerprint* (16 hex digits of a SHA-256) covers the weights,
+the normaliser and the policy config: LLMD statistics and thresholds record it, and refuse to
+serve another checkpoint, including one whose normaliser was swapped in from another run.
+Loading treats the files as untrusted: every error names the file and what was expected.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
+import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from vlafail_rl._io import atomic_write, atomic_write_text, check_output_dir, read_json
 from vlafail_rl.policies.flow import ChunkedFlowPolicy, FlowPolicyConfig
 from vlafail_rl.policies.normalizer import Normalizer
 
 __all__ = ["checkpoint_fingerprint", "load_policy", "save_policy"]
 
 CHECKPOINT_FORMAT = "vlafail-flow-policy"
+_FILES = ("model.safetensors", "normalizer.safetensors", "config.json")
 
 
 def checkpoint_fingerprint(path: str | Path) -> str:
-    """SHA-256 (16 hex digits) of a checkpoint's weights file."""
-    weights = Path(path) / "model.safetensors"
-    if not weights.is_file():
-        raise FileNotFoundError(f"no policy checkpoint at {path} (missing model.safetensors)")
+    """SHA-256 (16 hex digits) of a checkpoint's weights, normaliser and policy config.
+
+    Raises:
+        FileNotFoundError: if a checkpoint file is missing.
+    """
+    path = Path(path)
+    for name in _FILES:
+        if not (path / name).is_file():
+            raise FileNotFoundError(f"no policy checkpoint at {path} (missing {name})")
     h = hashlib.sha256()
-    with open(weights, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
+    for name in _FILES[:2]:
+        with open(path / name, "rb") as fh:
+            for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
+                h.update(block)
+    config = read_json(path / "config.json", "policy checkpoint config").get("config")
+    h.update(json.dumps(config, sort_keys=True).encode())
     return h.hexdigest()[:16]
 
 
@@ -40,16 +53,26 @@ def save_policy(
     policy: ChunkedFlowPolicy, path: str | Path, meta: dict[str, Any] | None = None
 ) -> str:
     """Writes a checkpoint directory atomically file by file; returns its fingerprint."""
-    path = Path(path)
-    path.mkdir(parents=True, exist_ok=True)
+    path = check_output_dir(path, "checkpoint folder")
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
-    tmp = path / "model.safetensors.tmp"
-    save_file(state, str(tmp))
-    os.replace(tmp, path / "model.safetensors")
-    policy.normalizer.save(path / "normalizer.safetensors")
+    atomic_write(path / "model.safetensors", lambda tmp: save_file(state, str(tmp)))
+    atomic_write(path / "normalizer.safetensors", policy.normalizer.save)
     doc = {"format": CHECKPOINT_FORMAT, "config": policy.config.to_dict(), "meta": meta or {}}
-    (path / "config.json").write_text(json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(path / "config.json", json.dumps(doc, indent=2) + "\n")
     return checkpoint_fingerprint(path)
+
+
+def _load_tensors(path: Path, what: str) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {path}")
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"{what} {path} is corrupt or truncated: {err}") from None
+    for key, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{what} {path}: tensor {key!r} holds NaN or inf")
+    return tensors
 
 
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolicy, dict[str, Any]]:
@@ -57,24 +80,30 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolic
 
     Raises:
         FileNotFoundError: if the directory is not a checkpoint.
-        ValueError: if its config is not a vlafail flow policy or the weights do not fit it.
+        ValueError: naming the file, if its config is not a vlafail flow policy, a file is
+            corrupt or truncated, holds NaN, or the weights do not fit the config.
     """
     path = Path(path)
     cfg_path = path / "config.json"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"no policy checkpoint at {path} (missing config.json)")
-    doc = json.loads(cfg_path.read_text())
+    doc = read_json(cfg_path, "policy checkpoint config")
     if doc.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a vlafail flow-policy checkpoint")
+        raise ValueError(f"{cfg_path} is not a vlafail flow-policy checkpoint config")
+    if not isinstance(doc.get("config"), dict):
+        raise ValueError(f"{cfg_path} has no policy config object under 'config'")
     try:
         config = FlowPolicyConfig(**doc["config"])
-    except TypeError as err:
-        raise ValueError(f"{path}/config.json has an invalid policy config: {err}") from None
-    policy = ChunkedFlowPolicy(config, Normalizer.load(path / "normalizer.safetensors"))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{cfg_path} has an invalid policy config: {err}") from None
+    norm_path = path / "normalizer.safetensors"
+    norm = Normalizer.from_tensors(_load_tensors(norm_path, "policy normaliser"), norm_path)
+    policy = ChunkedFlowPolicy(config, norm)
+    weights_path = path / "model.safetensors"
     try:
-        policy.load_state_dict(load_file(str(path / "model.safetensors"), device=device))
+        policy.load_state_dict(_load_tensors(weights_path, "policy weights"))
     except RuntimeError as err:
-        raise ValueError(f"{path}: weights do not match config.json: {err}") from None
-    meta = dict(doc.get("meta", {}))
+        raise ValueError(f"{weights_path}: weights do not match {cfg_path}: {err}") from None
+    meta = dict(doc.get("meta") or {})
     meta["fingerprint"] = checkpoint_fingerprint(path)
     return policy.to(device).eval(), meta

@@ -68,5 +68,19 @@ class Normalizer:
 
     @classmethod
     def load(cls, path: str | Path) -> Normalizer:
-        t = load_file(str(path))
-        return cls(t["obs_mean"], t["obs_std"], t["action_mean"], t["action_std"])
+        from safetensors import SafetensorError
+
+        try:
+            t = load_file(str(path))
+        except (SafetensorError, OSError) as err:
+            raise ValueError(f"normaliser {path} is missing, corrupt or truncated: {err}") from None
+        return cls.from_tensors(t, path)
+
+    @classmethod
+    def from_tensors(cls, tensors: dict[str, torch.Tensor], source: object) -> Normalizer:
+        """From the tensors of a normaliser file; errors name ``source``."""
+        keys = ("obs_mean", "obs_std", "action_mean", "action_std")
+        missing = [k for k in keys if k not in tensors]
+        if missing:
+            raise ValueError(f"normaliser {source} lacks the tensors {missing}")
+        return cls(*(tensors[k] for k in keys))
