@@ -1,12 +1,15 @@
-"""The stage cache: skip on unchanged inputs, recompute on changed ones, resume interrupted."""
+"""The stage cache: skip on unchanged inputs, recompute on changed ones, resume interrupted;
+never delete what it did not write, never read a result from the wrong place."""
 
 from __future__ import annotations
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 
-from vlafail_rl.pipeline.cache import StageCache, digest, file_digest
+from vlafail_rl.pipeline.cache import StageCache, digest, file_digest, stage_result
 
 
 def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
@@ -15,6 +18,9 @@ def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
     def fn(d):
         calls.append(d)
         (d / "out.txt").write_text("x")
+        if len(calls) == 1:
+            (d / "sub").mkdir()
+            (d / "sub" / "first-only.txt").write_text("old")
         return {"n": len(calls)}
 
     cache = StageCache(tmp_path)
@@ -22,13 +28,25 @@ def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
     mtime = (tmp_path / "s" / "out.txt").stat().st_mtime_ns
     assert cache.run("s", {"a": 1}, fn) == {"n": 1, "key": digest({"a": 1})}
     assert len(calls) == 1 and (tmp_path / "s" / "out.txt").stat().st_mtime_ns == mtime
-    # changed inputs clear the stage directory, then recompute
-    (tmp_path / "s" / "stale.txt").write_text("old")
+    # changed inputs remove the stage's own files, then recompute
     assert cache.run("s", {"a": 2}, fn)["n"] == 2
-    assert not (tmp_path / "s" / "stale.txt").exists()
+    assert not (tmp_path / "s" / "sub").exists()
     assert cache.events == [("s", "ran"), ("s", "skipped"), ("s", "ran")]
     doc = json.loads((tmp_path / "s" / "stage.json").read_text())
     assert doc["done"] and doc["key"] == digest({"a": 2}) and doc["inputs"] == {"a": 2}
+    assert doc["files"] == ["out.txt"] and doc["preexisting"] == []
+
+
+def test_stage_json_is_replaced_atomically_leaving_no_temporary(tmp_path):
+    seen = {}
+
+    def fn(d):
+        seen["during"] = json.loads((d / "stage.json").read_text())
+        return {}
+
+    StageCache(tmp_path).run("s", {"a": 1}, fn)
+    assert seen["during"]["done"] is False and seen["during"]["key"] == digest({"a": 1})
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == ["stage.json"]
 
 
 def test_interrupted_stage_reruns_in_place_keeping_its_partial_output(tmp_path):
@@ -48,6 +66,118 @@ def test_interrupted_stage_reruns_in_place_keeping_its_partial_output(tmp_path):
 
     cache.run("s", {"a": 1}, resume)
     assert seen["kept"] == "finished work"
+    # the partial output of the first try is the stage's own, not a pre-existing file
+    doc = json.loads((tmp_path / "s" / "stage.json").read_text())
+    assert doc["files"] == ["part1"] and doc["preexisting"] == []
+
+
+def test_user_files_in_a_stage_folder_survive_an_inputs_change(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "before.txt").write_text("put there before the stage first ran")
+    cache = StageCache(tmp_path)
+
+    def fn(d):
+        (d / "out").mkdir(exist_ok=True)
+        (d / "out" / "result.txt").write_text("stage output")
+        return {}
+
+    cache.run("s", {"a": 1}, fn)
+    (d / "notes.txt").write_text("added after the stage ran")
+    (d / "out" / "mine.txt").write_text("a user file inside the stage's own folder")
+    cache.run("s", {"a": 2}, lambda d: {})
+    assert (d / "before.txt").read_text() == "put there before the stage first ran"
+    assert (d / "notes.txt").read_text() == "added after the stage ran"
+    assert (d / "out" / "mine.txt").is_file() and not (d / "out" / "result.txt").exists()
+
+
+def test_interrupted_stage_with_changed_inputs_removes_only_what_it_wrote(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "user.txt").write_text("keep me")
+    cache = StageCache(tmp_path)
+
+    def crash(d):
+        (d / "partial.txt").write_text("half done")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        cache.run("s", {"a": 1}, crash)
+    cache.run("s", {"a": 2}, lambda d: {})
+    assert sorted(p.name for p in d.iterdir()) == ["stage.json", "user.txt"]
+
+
+@pytest.mark.parametrize(
+    "text",
+    ['{"key": "abc", "done": tr', "[1, 2]", '{"key": 3, "done": true}', "\udcff"],
+    ids=["truncated", "not-an-object", "wrong-types", "not-utf8"],
+)
+def test_garbled_stage_json_raises_naming_the_file_and_deletes_nothing(tmp_path, text):
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "data.bin").write_bytes(b"precious")
+    marker = d / "stage.json"
+    marker.write_bytes(text.encode("utf-8", "surrogateescape"))
+    calls = []
+    with pytest.raises(ValueError, match="delete the folder") as err:
+        StageCache(tmp_path).run("s", {"a": 1}, lambda d: calls.append(d) or {})
+    assert str(marker) in str(err.value) and "nothing was deleted" in str(err.value)
+    assert calls == [] and (d / "data.bin").read_bytes() == b"precious"
+    with pytest.raises(ValueError, match=r"stage\.json"):
+        stage_result(d)
+
+
+def test_a_record_without_file_list_is_not_cleared_on_changed_inputs(tmp_path):
+    d = tmp_path / "s"
+    d.mkdir()
+    (d / "stage.json").write_text(json.dumps({"key": "old", "done": True, "result": {}}))
+    (d / "ckpt").write_text("from an older vlafail")
+    with pytest.raises(ValueError, match="older vlafail"):
+        StageCache(tmp_path).run("s", {"a": 1}, lambda d: {})
+    assert (d / "ckpt").is_file()
+
+
+def _write_run(root: Path) -> dict:
+    def train(d):
+        (d / "checkpoint").mkdir()
+        (d / "checkpoint" / "w.bin").write_text("trained")
+        return {"checkpoint": str(d / "checkpoint"), "nested": [{"p": d / "checkpoint"}]}
+
+    def rollouts(d):
+        (d / "episodes").mkdir()
+        return {"path": str(d), "suite": "id"}
+
+    cache = StageCache(root)
+    return {"train": cache.run("train", {"a": 1}, train), "roll": cache.run("r", {}, rollouts)}
+
+
+def test_moved_run_folder_is_read_at_its_new_place_not_the_old_one(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    first = _write_run(Path("run/PushCube"))
+    assert first["train"]["checkpoint"] == "run/PushCube/train/checkpoint"
+    assert first["train"]["nested"] == [{"p": "run/PushCube/train/checkpoint"}]
+    doc = json.loads(Path("run/PushCube/train/stage.json").read_text())
+    assert doc["result"]["checkpoint"] == "train/checkpoint"  # relative to the root
+    shutil.move("run", "moved")
+    Path("run/PushCube/train/checkpoint").mkdir(parents=True)  # a decoy at the old place
+    cache = StageCache(Path("moved/PushCube"))
+    train = cache.run("train", {"a": 1}, lambda d: pytest.fail("recomputed"))
+    roll = cache.run("r", {}, lambda d: pytest.fail("recomputed"))
+    assert cache.events == [("train", "skipped"), ("r", "skipped")]
+    assert train["checkpoint"] == "moved/PushCube/train/checkpoint"
+    assert train["nested"] == [{"p": "moved/PushCube/train/checkpoint"}]
+    assert Path(train["checkpoint"], "w.bin").read_text() == "trained"
+    assert roll == {"path": "moved/PushCube/r", "suite": "id", "key": digest({})}
+    assert stage_result(Path("moved/PushCube/train"))["checkpoint"] == train["checkpoint"]
+
+
+def test_paths_outside_the_run_folder_are_stored_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("data").mkdir()
+    out = StageCache(Path("run")).run(
+        "demos", {}, lambda d: {"path": Path("data"), "name": "data-set"}
+    )
+    assert out["path"] == str(tmp_path.resolve() / "data") and out["name"] == "data-set"
 
 
 def test_digests_are_stable_and_content_based(tmp_path):

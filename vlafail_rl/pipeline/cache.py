@@ -8,24 +8,49 @@ differ in the last bit (BLAS kernels are not bitwise reproducible across process
 invalidate everything after it.
 A stage whose digest matches and that finished is skipped; one that was interrupted with the
 same inputs is rerun in place (collections and demo generation resume, so finished work is
-kept); one whose inputs changed has its directory cleared first.
+kept); one whose inputs changed has its own files removed first.
+
+Nothing is lost and nothing is read from the wrong place:
+
+- ``stage.json`` is replaced atomically (:func:`vlafail_rl._io.atomic_write_text`).
+- It records the files and folders that were in the stage folder before the stage first
+  started (``preexisting``) and, once it finished, those the stage created (``files``), all
+  relative to the stage folder. When the inputs change only the stage's own files are
+  removed (for an interrupted stage: everything that was not there before it started); any
+  other content of the folder is kept. A ``stage.json`` that cannot be read, is malformed,
+  or predates these records never leads to deletion: it raises a :class:`ValueError` naming
+  the file and what to do.
+- Paths in a result that lie inside the cache root are stored relative to it (their places
+  are listed under ``relative_paths``) and resolved against the actual root when read, so a
+  run folder that is moved or copied keeps working and never reads a folder left at its old
+  place. Path objects outside the root are stored absolute.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
-import shutil
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
-__all__ = ["StageCache", "digest", "file_digest"]
+from vlafail_rl._io import atomic_write_text, check_output_dir, read_json
+
+__all__ = ["STAGE_FILE", "StageCache", "digest", "file_digest", "read_stage", "stage_result"]
 
 logger = logging.getLogger(__name__)
+
+STAGE_FILE = "stage.json"
+"""The record of a stage, in its folder."""
+STAGE_VERSION = 2
+"""Version 2 records the stage's files and its relative paths; version 1 had no field."""
+
+_Pointer = list[str | int]
 
 
 def digest(value: Any) -> str:
@@ -41,6 +66,144 @@ def file_digest(path: str | Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()[:16]
+
+
+def _what_to_do(marker: Path) -> str:
+    d = marker.parent
+    return (
+        f"it does not tell which files of {d} the stage wrote, so nothing was deleted. To "
+        f"recompute the stage, delete the folder {d} (its whole content), or only the file "
+        f"{marker} (the stage then reruns in place and keeps every file already there)"
+    )
+
+
+def _malformed(marker: Path, problem: str) -> ValueError:
+    return ValueError(f"stage record {marker} is malformed ({problem}): {_what_to_do(marker)}")
+
+
+def _is_relative_name(value: Any) -> bool:
+    if not isinstance(value, str) or not value:
+        return False
+    p = PurePosixPath(value)
+    return not p.is_absolute() and ".." not in p.parts
+
+
+def _check_names(marker: Path, doc: dict[str, Any], name: str) -> None:
+    names = doc[name]
+    if not isinstance(names, list) or not all(_is_relative_name(n) for n in names):
+        raise _malformed(marker, f"{name!r} must list paths inside the stage folder")
+
+
+def read_stage(stage_dir: str | Path) -> dict[str, Any] | None:
+    """The validated ``stage.json`` of a stage folder, or None when it has none.
+
+    Raises:
+        ValueError: naming the file, if it is unreadable, not JSON or malformed.
+    """
+    marker = Path(stage_dir) / STAGE_FILE
+    if not os.path.lexists(marker):
+        return None
+    try:
+        doc = read_json(marker, "stage record")
+    except (ValueError, FileNotFoundError) as err:
+        raise ValueError(f"{err}: {_what_to_do(marker)}") from None
+    if not isinstance(doc.get("key"), str) or not isinstance(doc.get("done"), bool):
+        raise _malformed(marker, "it needs a string 'key' and a boolean 'done'")
+    if doc["done"] and not isinstance(doc.get("result"), dict):
+        raise _malformed(marker, "a finished stage needs a 'result' object")
+    if "version" in doc:
+        if doc["version"] != STAGE_VERSION:
+            raise _malformed(marker, f"version {doc['version']!r}, expected {STAGE_VERSION}")
+        _check_names(marker, doc, "preexisting")
+        if doc["done"]:
+            _check_names(marker, doc, "files")
+            pointers = doc.get("relative_paths")
+            if not isinstance(pointers, list) or not all(
+                isinstance(p, list) and p and all(isinstance(k, (str, int)) for k in p)
+                for p in pointers
+            ):
+                raise _malformed(marker, "'relative_paths' must be a list of key lists")
+    return doc
+
+
+def _resolve(doc: dict[str, Any], root: Path, marker: Path) -> dict[str, Any]:
+    """``doc["result"]`` with its relative paths joined to ``root``."""
+    result = copy.deepcopy(doc["result"])
+    for pointer in doc.get("relative_paths", []):
+        holder: Any = result
+        try:
+            for k in pointer[:-1]:
+                holder = holder[k]
+            value = holder[pointer[-1]]
+        except (KeyError, IndexError, TypeError):
+            raise _malformed(marker, f"no result value at {pointer}") from None
+        if not _is_relative_name(value):
+            raise _malformed(marker, f"the path at {pointer} is not inside the run folder")
+        holder[pointer[-1]] = str(root / value)
+    return result
+
+
+def stage_result(stage_dir: str | Path) -> dict[str, Any] | None:
+    """A finished stage's result with its paths resolved against the actual cache root.
+
+    Returns None when the stage has no ``stage.json`` or did not finish.
+
+    Raises:
+        ValueError: naming the file, if ``stage.json`` is unreadable or malformed.
+    """
+    stage_dir = Path(stage_dir)
+    doc = read_stage(stage_dir)
+    if doc is None or not doc["done"]:
+        return None
+    return _resolve(doc, stage_dir.parent, stage_dir / STAGE_FILE)
+
+
+def _store(value: Any, root: str, pointer: _Pointer, pointers: list[_Pointer]) -> Any:
+    """``value`` with its paths inside ``root`` made relative (their places in ``pointers``).
+
+    A path is a ``PathLike`` or a string naming an existing file or folder. Paths outside
+    ``root`` are stored absolute when given as ``PathLike``, and as they are when strings.
+    """
+    if isinstance(value, dict):
+        return {k: _store(v, root, [*pointer, k], pointers) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_store(v, root, [*pointer, i], pointers) for i, v in enumerate(value)]
+    is_pathlike = isinstance(value, os.PathLike)
+    if is_pathlike or (isinstance(value, str) and value and os.path.lexists(value)):
+        absolute = Path(os.path.abspath(value))
+        if absolute.is_relative_to(root):
+            pointers.append(pointer)
+            return absolute.relative_to(root).as_posix() or "."
+        if is_pathlike:
+            return str(Path(value).resolve())
+    return value
+
+
+def _entries(d: Path) -> set[str]:
+    """Every file, folder and link below ``d`` (relative, POSIX), except ``stage.json``."""
+    out: set[str] = set()
+    for top, dirs, files in os.walk(d):
+        for name in (*dirs, *files):
+            out.add(Path(top, name).relative_to(d).as_posix())
+    out.discard(STAGE_FILE)
+    return out
+
+
+def _remove_own(d: Path, own: list[str]) -> tuple[int, int]:
+    """Removes the stage's own entries (children before folders); returns (removed, kept)."""
+    removed = kept = 0
+    for rel in sorted(set(own), reverse=True):  # "a/b" sorts after "a": children first
+        p = d / rel
+        if p.is_symlink() or p.is_file():
+            p.unlink(missing_ok=True)
+            removed += 1
+        elif p.is_dir():
+            if any(p.iterdir()):
+                kept += 1  # holds files the stage did not write
+            else:
+                p.rmdir()
+                removed += 1
+    return removed, kept
 
 
 @dataclass
@@ -62,7 +225,27 @@ class StageCache:
     events: list[tuple[str, str]] = field(default_factory=list)
 
     def stage_dir(self, name: str) -> Path:
-        return self.root / name
+        return Path(self.root) / name
+
+    def _clear(self, d: Path, doc: dict[str, Any]) -> None:
+        marker = d / STAGE_FILE
+        if "version" not in doc:
+            raise ValueError(
+                f"stage record {marker} was written by an older vlafail, which did not record "
+                f"the files the stage wrote; the stage's inputs changed, so its old output "
+                f"must go, but {_what_to_do(marker)}"
+            )
+        if doc["done"]:
+            own = list(doc["files"])
+        else:
+            own = sorted(_entries(d) - set(doc["preexisting"]))
+        removed, kept = _remove_own(d, own)
+        logger.info(
+            "%s: removed the stage's %d old files and folders%s",
+            d,
+            removed,
+            f" (kept {kept} folders holding other files)" if kept else "",
+        )
 
     def run(
         self, name: str, inputs: dict[str, Any], fn: Callable[[Path], dict[str, Any]]
@@ -70,32 +253,55 @@ class StageCache:
         """The result of stage ``name``: cached if ``inputs`` are unchanged, else ``fn(dir)``.
 
         ``fn`` receives the stage directory and returns a JSON-able dict; the stage's input
-        digest is added to it as ``"key"`` for later stages to depend on.
+        digest is added to it as ``"key"`` for later stages to depend on. Paths in the
+        result (``PathLike`` values, and strings naming existing files) that lie inside
+        ``root`` are returned joined to ``root`` (as stored, then read back), also when the
+        root was moved since the stage ran.
+
+        Raises:
+            ValueError: if the stage's ``stage.json`` is unreadable or malformed, or
+                predates the record of the stage's files while its inputs changed (nothing
+                is deleted then).
         """
-        d = self.stage_dir(name)
-        marker = d / "stage.json"
+        d = check_output_dir(self.stage_dir(name), f"the folder of stage {name}")
+        marker = d / STAGE_FILE
         key = digest(inputs)
-        if marker.is_file():
-            try:
-                doc = json.loads(marker.read_text())
-            except json.JSONDecodeError:
-                doc = {}
-            if doc.get("key") == key and doc.get("done"):
+        doc = read_stage(d)
+        preexisting: list[str] | None = None
+        if doc is not None:
+            if doc["key"] == key and doc["done"]:
                 logger.info("stage %s: inputs unchanged, skipped", name)
                 self.events.append((name, "skipped"))
-                return {**doc["result"], "key": key}
-            if doc.get("key") != key:
+                return {**_resolve(doc, Path(self.root), marker), "key": key}
+            if doc["key"] == key:
+                logger.info("stage %s: interrupted earlier, rerunning in place", name)
+                # a record of an older vlafail has no list: keep all that is there
+                preexisting = doc.get("preexisting")
+            else:
                 logger.info("stage %s: inputs changed, recomputing from scratch", name)
-                shutil.rmtree(d)
+                self._clear(d, doc)
         d.mkdir(parents=True, exist_ok=True)
-        marker.write_text(json.dumps({"key": key, "inputs": inputs, "done": False}, default=str))
+        if preexisting is None:
+            preexisting = sorted(_entries(d))
+        record = {"version": STAGE_VERSION, "key": key, "inputs": inputs}
+        start_doc = {**record, "done": False, "preexisting": preexisting}
+        atomic_write_text(marker, json.dumps(start_doc, indent=2, default=str))
         start = time.perf_counter()
         result = {**fn(d), "key": key}
         seconds = time.perf_counter() - start
-        doc = {"key": key, "inputs": inputs, "done": True, "seconds": seconds, "result": result}
-        tmp = marker.with_name("stage.json.tmp")
-        tmp.write_text(json.dumps(doc, indent=2, default=str))
-        tmp.replace(marker)
+        pointers: list[_Pointer] = []
+        stored = _store(result, os.path.abspath(self.root), [], pointers)
+        done_doc = {
+            **record,
+            "done": True,
+            "seconds": seconds,
+            "result": stored,
+            "relative_paths": pointers,
+            "preexisting": preexisting,
+            "files": sorted(_entries(d) - set(preexisting)),
+        }
+        text = json.dumps(done_doc, indent=2, default=str)
+        atomic_write_text(marker, text)
         logger.info("stage %s: done in %.1f s", name, seconds)
         self.events.append((name, "ran"))
-        return result
+        return _resolve(json.loads(text), Path(self.root), marker)
