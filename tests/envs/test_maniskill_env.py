@@ -168,3 +168,114 @@ def test_rgb_observations():
     td = env.reset()
     assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape[-1] == 3
     env.close()
+
+
+# ------------------------------------------------------------- stale contacts at reset
+# PickCube's state observation: qpos (9), qvel (9), is_grasped (1), tcp pose (7), goal (3),
+# cube pose (7), tcp->cube (3), cube->goal (3).
+IS_GRASPED, TCP_TO_CUBE = 18, slice(36, 39)
+GRASP_STEPS = 90
+
+
+class GraspPolicy:
+    """Closed-loop scripted grasp from the state observation: above the cube, down, close, lift.
+
+    Unchunked ``pd_ee_delta_pos`` actions (one unit moves the TCP 0.1 m); it counts its steps.
+    """
+
+    def __init__(self) -> None:
+        self.t = 0
+
+    def __call__(self, td):
+        to_cube = td["observation"][TCP_TO_CUBE]
+        if self.t < 25:
+            delta, grip = to_cube + torch.tensor([0.0, 0.0, 0.05]), 1.0
+        elif self.t < 55:
+            delta, grip = to_cube, 1.0
+        elif self.t < 70:
+            delta, grip = to_cube, -1.0
+        else:
+            delta, grip = torch.tensor([0.0, 0.0, 0.05]), -1.0
+        self.t += 1
+        action = torch.cat([(delta / 0.1).clamp(-1, 1), torch.tensor([grip])])
+        return td.set("action", action)
+
+
+def replay(actions: torch.Tensor):
+    it = iter(actions)
+    return lambda td: td.set("action", next(it))
+
+
+def grasp_episode(env: ManiSkillEnv, seed: int):
+    """Runs the scripted grasp from a reset to ``seed``; returns the trajectory."""
+    td = env.reset_with_seed(seed)
+    return env.rollout(GRASP_STEPS, GraspPolicy(), auto_reset=False, tensordict=td)
+
+
+def assert_same_tensordict(a, b) -> None:
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=f"{key} differs")
+
+
+@pytest.fixture(scope="module")
+def fresh_grasp():
+    """A fresh env's reset to seed 5 and its scripted grasp (the reference)."""
+    env = ManiSkillEnv("PickCube", seed=0)
+    reset = env.reset_with_seed(5).clone()
+    traj = grasp_episode(env, 5)
+    env.close()
+    assert traj["next", "observation"][-1, IS_GRASPED] == 1.0  # a contact-rich episode
+    return reset, traj
+
+
+@pytest.fixture
+def env_after_a_grasp():
+    """An env whose previous episode (seed 11) ended holding the cube."""
+    env = ManiSkillEnv("PickCube", seed=0)
+    traj = grasp_episode(env, 11)
+    assert traj["next", "observation"][-1, IS_GRASPED] == 1.0
+    yield env
+    env.close()
+
+
+def test_reset_after_a_grasp_has_no_stale_is_grasped(fresh_grasp, env_after_a_grasp):
+    reset, _ = fresh_grasp
+    after = env_after_a_grasp.reset_with_seed(5)
+    assert after["observation"][IS_GRASPED] == 0.0
+    assert_same_tensordict(after, reset)  # every entry, bit for bit
+
+
+def test_trajectory_after_a_grasp_equals_the_fresh_envs_bit_for_bit(fresh_grasp, env_after_a_grasp):
+    _, traj = fresh_grasp
+    env = env_after_a_grasp
+    td = env.reset_with_seed(5)
+    again = env.rollout(GRASP_STEPS, replay(traj["action"]), auto_reset=False, tensordict=td)
+    assert_same_tensordict(again, traj)
+
+
+def test_reset_contact_refresh_costs_little(env_after_a_grasp):
+    """The repeated reset keeps a reset's cost in milliseconds (about 2x: two resets)."""
+    import time
+
+    env = env_after_a_grasp
+    start = time.perf_counter()
+    for k in range(10):
+        env.reset_with_seed(100 + k)
+    assert (time.perf_counter() - start) / 10 < 0.5
+
+
+@pytest.mark.gpu
+def test_gpu_partial_reset_does_not_step_the_other_envs():
+    """The CPU contact refresh (a physics step) is not applied to GPU-batched envs, where it
+    would advance every sub-scene: a partial reset leaves the other envs' state untouched."""
+    env = ManiSkillEnv("PickCube", chunk=CHUNK, num_envs=4, sim_backend="physx_cuda", seed=0)
+    td = env.reset()
+    td["action"] = torch.zeros(4, 16, 4, device=env.device)
+    td = env.step(td)["next"].clone()
+    before = env._env.get_state().clone()
+    td["_reset"] = torch.tensor([[True], [False], [False], [True]], device=env.device)
+    env.reset(td)
+    after = env._env.get_state()
+    torch.testing.assert_close(after[1:3], before[1:3], rtol=0, atol=0)
+    env.close()

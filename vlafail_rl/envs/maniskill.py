@@ -281,13 +281,35 @@ class ManiSkillEnv(EnvBase):
         )
         if isinstance(seed_arg, int):
             seeds[:] = seed_arg
-        raw, _ = self._env.reset(seed=seed_arg, options=options)
+        raw, reset_info = self._env.reset(seed=seed_arg, options=options)
+        if self.sim_backend == "physx_cpu" and not reset_info.get("reconfigure", False):
+            raw = self._reset_with_fresh_contacts(seed_arg, options)
         self._noise_gen.manual_seed(int(seeds[0]) ^ 0x5EED)
         self._latency_fill[idx.to(self._latency_fill.device)] = True
         self._last_seed[idx] = seeds
         obs = self._convert_obs(raw)
         info = self._env.get_info()
         return self._pack(obs, info["success"], reward=None, reset=True)
+
+    def _reset_with_fresh_contacts(self, seed: int | list[int], options: dict[str, Any]) -> Any:
+        """Repeats a CPU reset after one physics step, so that contacts belong to the new episode.
+
+        SAPIEN's CPU PhysX system reports the contacts of its last ``step()``, and a reset only
+        sets poses: ManiSkill's contact-based quantities (``is_grasped`` in PickCube's
+        observation, StackCube's success) at reset would come from the previous episode's last
+        step (a fresh env, never stepped, reports none). One physics step from the new
+        configuration recomputes the contacts; the repeated seeded reset then puts every pose,
+        velocity and controller target back exactly, and leaves the simulator's later steps as
+        they are without this step (a state restore through ``set_state_dict`` does not: it
+        perturbs the next steps by ~1e-6). A reset that reconfigured the scene (a new PhysX
+        scene, without contacts) needs none of this.
+        """
+        env = self._env
+        env.scene.px.step()
+        if env.reconfiguration_freq != 0:  # the repeat must not count towards reconfiguration
+            env._reconfig_counter += 1
+        raw, _ = env.reset(seed=seed, options=options)
+        return raw
 
     def _pack(
         self,
