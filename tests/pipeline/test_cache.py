@@ -5,11 +5,16 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
+from vlafail_rl._io import LOCK_NAME, OutputBusyError
+from vlafail_rl.pipeline import PipelineConfig, run_pipeline
 from vlafail_rl.pipeline.cache import StageCache, digest, file_digest, stage_result
+from vlafail_rl.pipeline.run import load_task_results, report_from_cache
 
 
 def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
@@ -178,6 +183,75 @@ def test_paths_outside_the_run_folder_are_stored_absolute(tmp_path, monkeypatch)
         "demos", {}, lambda d: {"path": Path("data"), "name": "data-set"}
     )
     assert out["path"] == str(tmp_path.resolve() / "data") and out["name"] == "data-set"
+
+
+def test_moved_run_folder_gives_task_results_at_the_new_place(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cache = StageCache(Path("run/PushCube"))
+
+    def file_stage(name):
+        def make(d):
+            (d / name).write_text(name)
+            return {"path": str(d / name)}
+
+        return make
+
+    for stage in ("train", "thresholds", "scores-seed0", "evaluate"):
+        cache.run(stage, {}, file_stage(stage))
+    cache.run("rollouts-test-id", {}, lambda d: {"path": str(d), "suite": "id"})
+    shutil.move("run", "elsewhere")
+    for stage in ("thresholds", "evaluate"):  # decoys at the old place
+        Path("run/PushCube", stage).mkdir(parents=True)
+        Path("run/PushCube", stage, stage).write_text("decoy")
+    got = load_task_results(Path("elsewhere"), "PushCube")
+    assert got["metrics"]["path"] == "elsewhere/PushCube/evaluate/evaluate"
+    assert Path(got["thresholds"]["path"]).read_text() == "thresholds"
+    assert [t["path"] for t in got["tests"]] == ["elsewhere/PushCube/rollouts-test-id"]
+    assert got["scores"][0]["path"] == "elsewhere/PushCube/scores-seed0/scores-seed0"
+
+
+_HOLD = (
+    "import sys, time\n"
+    "from vlafail_rl._io import OutputLock\n"
+    "OutputLock(sys.argv[1], 'holder').acquire()\n"
+    "print('held', flush=True)\n"
+    "time.sleep(120)\n"
+)
+
+
+def test_a_second_pipeline_on_the_same_run_folder_fails_while_the_first_runs(tmp_path):
+    run_dir = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD, str(run_dir)], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        cfg = PipelineConfig(tasks=("PushCube",), run_dir=run_dir, wandb_mode="disabled")
+        with pytest.raises(OutputBusyError, match=f"pid {holder.pid}"):
+            run_pipeline(cfg)
+        with pytest.raises(OutputBusyError, match="one writer per folder"):
+            report_from_cache(run_dir, ("PushCube",))
+        assert sorted(p.name for p in run_dir.iterdir()) == [LOCK_NAME]  # nothing written
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+    # the holder is gone: its lock is taken over, and the run folder is read
+    with pytest.raises(FileNotFoundError, match="no finished task"):
+        report_from_cache(run_dir, ("PushCube",))
+    assert not (run_dir / LOCK_NAME).exists()
+
+
+def test_run_dir_that_is_an_existing_file_is_refused_before_any_work(tmp_path):
+    path = tmp_path / "run"
+    path.write_text("not a folder")
+    for run_dir in (path, path / "below"):
+        cfg = PipelineConfig(tasks=("PushCube",), run_dir=run_dir, wandb_mode="disabled")
+        with pytest.raises(ValueError, match=r"--run-dir .* is an existing file"):
+            run_pipeline(cfg)
+        with pytest.raises(ValueError, match=r"--run-dir .* is an existing file"):
+            report_from_cache(run_dir, ("PushCube",))
+    assert path.read_text() == "not a folder" and sorted(tmp_path.iterdir()) == [path]
 
 
 def test_digests_are_stable_and_content_based(tmp_path):

@@ -1,14 +1,20 @@
-"""``run_pipeline``: every task's stages, then the report and the W&B dashboard."""
+"""``run_pipeline``: every task's stages, then the report and the W&B dashboard.
+
+One writer per run folder: :func:`run_pipeline` and :func:`report_from_cache` hold an
+:class:`~vlafail_rl._io.OutputLock` on it for their whole duration, so a second
+``vlafail pipeline`` on the same run folder fails at once with
+:class:`~vlafail_rl._io.OutputBusyError`.
+"""
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
 
+from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, read_json
 from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.pipeline.cache import StageCache
+from vlafail_rl.pipeline.cache import StageCache, stage_result
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages import run_task
 
@@ -21,7 +27,7 @@ def _overhead_section(path: Path) -> tuple[str, list[Any]] | None:
     """The overhead benchmark's table and plot, if ``benchmarks.bench_overhead`` wrote them."""
     if not path.is_file():
         return None
-    doc = json.loads(path.read_text())
+    doc = read_json(path, "overhead benchmark result")
     items: list[Any] = [
         "Per-query wall time as a ratio to raw sampling, measured side by side in one run "
         f"(torch threads: {doc.get('torch_threads', '?')}).",
@@ -54,12 +60,21 @@ def run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
     Returns:
         ``{"runs": per-task results, "report": {"markdown", "html", "metrics"},
         "events": [(stage, "ran" | "skipped"), ...], "wandb_sync": command or None}``.
+
+    Raises:
+        ValueError: if ``cfg.run_dir`` is (or lies below) an existing file, before any work.
+        OutputBusyError: if another process is writing the same run folder.
     """
-    cfg.run_dir.mkdir(parents=True, exist_ok=True)
+    check_output_dir(cfg.run_dir, "--run-dir")
+    with OutputLock(cfg.run_dir, "vlafail pipeline"):
+        return _run_pipeline(cfg)
+
+
+def _run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
     config_text = json_dumps(cfg.to_dict()) + "\n"
     config_path = cfg.run_dir / "config.json"
     if not config_path.is_file() or config_path.read_text() != config_text:
-        config_path.write_text(config_text)
+        atomic_write_text(config_path, config_text)
     runs = []
     events: list[tuple[str, str]] = []
     for task in cfg.tasks:
@@ -96,49 +111,46 @@ def run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
             {k: Path(v) for k, v in report.items()},
             cfg.wandb_mode,
         )
-        (cfg.run_dir / "wandb_sync.txt").write_text((sync or "") + "\n")
+        atomic_write_text(cfg.run_dir / "wandb_sync.txt", (sync or "") + "\n")
     elif (cfg.run_dir / "wandb_sync.txt").is_file():
         sync = (cfg.run_dir / "wandb_sync.txt").read_text().strip() or None
     return {"runs": runs, "report": report, "events": events, "wandb_sync": sync}
 
 
-def _stage_result(d: Path) -> dict[str, Any] | None:
-    marker = d / "stage.json"
-    if not marker.is_file():
-        return None
-    doc = json.loads(marker.read_text())
-    return doc["result"] if doc.get("done") else None
-
-
 def load_task_results(run_dir: Path, task: str) -> dict[str, Any] | None:
     """A task's finished stage results as :func:`run_task` returns them (None if unfinished).
 
-    Reads only ``stage.json`` files: nothing is computed. Run directories written before the
-    LLMD fit was split into one stage per seed (a single ``llmd`` stage) are read too.
+    Reads only ``stage.json`` files: nothing is computed. Paths are resolved against
+    ``run_dir`` as it is now (a moved run folder is read at its new place). Run directories
+    written before the LLMD fit was split into one stage per seed (a single ``llmd`` stage)
+    are read too.
+
+    Raises:
+        ValueError: naming the file, if a ``stage.json`` is unreadable or malformed.
     """
     root = Path(run_dir) / task
-    metrics = _stage_result(root / "evaluate")
+    metrics = stage_result(root / "evaluate")
     if metrics is None:
         return None
     llmd: dict[str, Any] = {}
     for d in sorted(root.glob("llmd-*")):
-        res = _stage_result(d)
+        res = stage_result(d)
         if res is not None:
             llmd[d.name.removeprefix("llmd-")] = res
-    if not llmd and (old := _stage_result(root / "llmd")) is not None:
+    if not llmd and (old := stage_result(root / "llmd")) is not None:
         llmd = {k: v for k, v in old.items() if isinstance(v, dict)}
     scores = []
     for k in range(len(list(root.glob("scores-seed*")))):
-        res = _stage_result(root / f"scores-seed{k}")
+        res = stage_result(root / f"scores-seed{k}")
         if res is None:
             break
         scores.append(res)
     return {
         "task": task,
-        "train": _stage_result(root / "train") or {},
-        "thresholds": _stage_result(root / "thresholds"),
+        "train": stage_result(root / "train") or {},
+        "thresholds": stage_result(root / "thresholds"),
         "llmd": llmd,
-        "tests": [r for d in sorted(root.glob("rollouts-test-*")) if (r := _stage_result(d))],
+        "tests": [r for d in sorted(root.glob("rollouts-test-*")) if (r := stage_result(d))],
         "scores": scores,
         "metrics": metrics,
         "events": [],
@@ -155,12 +167,27 @@ def report_from_cache(
 
     Each task keeps the seeds it was run with. Tasks without a finished ``evaluate`` stage
     are left out and named in the result.
+
+    Raises:
+        FileNotFoundError: if ``run_dir`` is missing or holds no finished task.
+        ValueError: if ``run_dir`` or ``out`` is an existing file, or a record is malformed.
+        OutputBusyError: if another process is writing the run folder.
     """
+    run_dir = check_output_dir(run_dir, "--run-dir")
+    if not run_dir.is_dir():
+        raise FileNotFoundError(f"no run folder {run_dir}")
+    out = check_output_dir(out if out is not None else run_dir / "report", "--out")
+    with OutputLock(run_dir, "vlafail pipeline report"):
+        return _report_from_cache(run_dir, tasks, out, figures)
+
+
+def _report_from_cache(
+    run_dir: Path, tasks: tuple[str, ...], out: Path, figures: bool
+) -> dict[str, Any]:
     from vlafail_rl.report.build import build_report
 
-    run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
-    config = json.loads(config_path.read_text()) if config_path.is_file() else {"alpha": 0.05}
+    config = read_json(config_path, "run config") if config_path.is_file() else {"alpha": 0.05}
     runs, missing = [], []
     for task in tasks:
         r = load_task_results(run_dir, task)
@@ -173,5 +200,5 @@ def report_from_cache(
         "seeds_per_task": {r["task"]: len(r["scores"]) for r in runs},
     }
     extra = [s for s in [_overhead_section(run_dir / "overhead.json")] if s is not None]
-    paths = build_report(out or run_dir / "report", runs, config, figures, extra)
+    paths = build_report(out, runs, config, figures, extra)
     return {"runs": runs, "report": {k: str(v) for k, v in paths.items()}, "missing": missing}
