@@ -1,18 +1,23 @@
-"""The evaluate stage's math against brute force: thresholds, metrics, CIs, ACC ablations."""
+"""The evaluate stage's math against brute force: thresholds, metrics, CIs, ACC ablations;
+the thresholds stage refuses a calibration set too small for alpha."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
 
+from vlafail_rl.calibration import ThresholdSet
 from vlafail_rl.detectors import rank_fusion
 from vlafail_rl.metrics.summary import evaluate_detectors
+from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.evaluation import aggregate_seeds, evaluate_scores
-from vlafail_rl.pipeline.stages import _acc_variants
+from vlafail_rl.pipeline.stages import _acc_variants, _thresholds_stage
 
 
 def _episodes(rng, n, shift=0.0):
@@ -108,3 +113,55 @@ def test_acc_ablation_variants_follow_the_definition():
         np.testing.assert_allclose(
             out[f"acc_O{o}"].numpy(), _brute_acc(chunks, 8, o, 1e-2, 0.8, True), rtol=1e-9
         )
+
+
+def _fake_calibration(monkeypatch, successes: int, failures: int) -> list:
+    rng = np.random.default_rng(2)
+    eps = [
+        SimpleNamespace(
+            success=k < successes,
+            steps={d: torch.as_tensor(rng.random(rng.integers(3, 9))) for d in ("llmd", "acc")},
+        )
+        for k in range(successes + failures)
+    ]
+    monkeypatch.setattr("vlafail_rl.data.rollouts.load_rollouts", lambda path: eps)
+    return eps
+
+
+def test_calibration_set_too_small_for_alpha_fails_the_thresholds_stage(tmp_path, monkeypatch):
+    eps = _fake_calibration(monkeypatch, successes=15, failures=15)
+    cfg = PipelineConfig(run_dir=tmp_path, calibration_rollouts=30, calibration_sizes=(20,))
+    cache = StageCache(tmp_path / "PickCube")
+    calib = {"key": "c", "path": str(tmp_path / "PickCube" / "rollouts-calibration")}
+    with pytest.raises(RuntimeError, match=r"15 successful .* alpha=0\.05 need at least 19"):
+        _thresholds_stage(cfg, calib, cache)
+    assert not (tmp_path / "PickCube" / "thresholds" / "thresholds.json").exists()
+    # at alpha 0.1 (9 needed) the same 15 episodes give finite thresholds
+    out = _thresholds_stage(replace(cfg, alpha=0.1), calib, cache)
+    ts = ThresholdSet.load(out["path"])
+    good = [e for e in eps if e.success]
+    for d in ("llmd", "acc"):
+        assert ts[d] == _brute_threshold([e.steps[d].numpy() for e in good], 0.1)
+    assert out["num_calibration"] == 15
+
+
+def test_no_successful_calibration_episode_fails_the_thresholds_stage(tmp_path, monkeypatch):
+    _fake_calibration(monkeypatch, successes=0, failures=30)
+    cfg = PipelineConfig(run_dir=tmp_path, calibration_rollouts=30, calibration_sizes=(20,))
+    calib = {"key": "c", "path": str(tmp_path / "rollouts-calibration")}
+    with pytest.raises(RuntimeError, match=r"0 successful .* never succeeds"):
+        _thresholds_stage(cfg, calib, StageCache(tmp_path))
+
+
+@pytest.mark.parametrize(
+    ("field", "overrides"),
+    [
+        ("calibration_sizes", {"calibration_sizes": (5, 18)}),
+        ("calibration_rollouts", {"calibration_rollouts": 10}),
+        ("calibration_sizes", {"calibration_sizes": (20,), "alpha": 0.01}),
+    ],
+)
+def test_config_whose_calibration_cannot_reach_alpha_is_refused_before_any_work(field, overrides):
+    with pytest.raises(ValueError, match=f"raise {field} or alpha"):
+        PipelineConfig(**overrides)
+    PipelineConfig(calibration_sizes=(5, 19))  # 19 reach alpha 0.05

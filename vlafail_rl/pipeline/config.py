@@ -109,6 +109,19 @@ class PipelineConfig:
             )
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must lie in (0, 1), got {self.alpha!r}")
+        from vlafail_rl.calibration import min_calibration_size
+
+        need = min_calibration_size(self.alpha)
+        for name, n in (
+            ("calibration_sizes", max(self.calibration_sizes)),
+            ("calibration_rollouts", self.calibration_rollouts),
+        ):
+            if n < need:
+                raise ValueError(
+                    f"{name} allows at most {n} calibration episodes, but conformal thresholds "
+                    f"at alpha={self.alpha} need at least {need} successful ones (with fewer "
+                    f"they are infinite and FAIL never alarms): raise {name} or alpha"
+                )
         if self.wandb_mode not in ("offline", "online", "disabled"):
             raise ValueError(
                 f"wandb_mode must be offline, online or disabled, got {self.wandb_mode!r}"

@@ -23,6 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
+from vlafail_rl._io import atomic_write, read_json
 from vlafail_rl.pipeline.cache import StageCache, file_digest
 from vlafail_rl.pipeline.config import PipelineConfig
 
@@ -55,7 +56,9 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
                 f"{path} holds {doc['num_episodes']} demos, fewer than demos={cfg.demos}"
             )
         inputs = {"external": str(path), "dataset": file_digest(path / "dataset.json")}
-        return cache.run("demos", inputs, lambda d: {"path": str(path), **inputs})
+        # the dataset where it is now (its digest is in the key), absolute
+        here = {"path": str(path.resolve())}
+        return {**cache.run("demos", inputs, lambda d: {**here, **inputs}), **here}
 
     def make(d: Path) -> dict[str, Any]:
         out = generate_demos(
@@ -76,14 +79,16 @@ def _train_stage(
         ckpt = Path(cfg.ckpt_root) / task / "checkpoint"
         inputs = {"external": str(ckpt), "fingerprint": checkpoint_fingerprint(ckpt)}
         summary_path = ckpt.parent / "summary.json"
-        summary = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        summary = read_json(summary_path, "training summary") if summary_path.is_file() else {}
+        # the checkpoint where it is now (its fingerprint is in the key), absolute
+        here = {"checkpoint": str(ckpt.resolve())}
         result = {
-            "checkpoint": str(ckpt),
+            **here,
             "fingerprint": inputs["fingerprint"],
             "id_success": summary.get("id_success"),
             "train_seconds": summary.get("train_seconds"),
         }
-        return cache.run("train", inputs, lambda d: result)
+        return {**cache.run("train", inputs, lambda d: result), **here}
     inputs = {
         "task": task,
         "demos": demos["key"],
@@ -210,16 +215,31 @@ def _calibration_episodes(cfg: PipelineConfig, path: str | Path) -> list[Any]:
 def _thresholds_stage(
     cfg: PipelineConfig, calib: dict[str, Any], cache: StageCache
 ) -> dict[str, Any]:
-    from vlafail_rl.calibration import calibrate
+    """Cached: conformal thresholds of LLMD and ACC (FAIL's members) at ``cfg.alpha``.
+
+    Raises:
+        RuntimeError: if the successful calibration episodes are too few for a finite
+            threshold at ``cfg.alpha`` (FAIL would never alarm), giving how many were found
+            and how many are needed.
+    """
+    from vlafail_rl.calibration import calibrate, min_calibration_size
 
     inputs = {"calibration": calib["key"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
 
     def make(d: Path) -> dict[str, Any]:
         good = _calibration_episodes(cfg, calib["path"])
-        if not good:
+        need = min_calibration_size(cfg.alpha)
+        if len(good) < need:
+            why = (
+                "the policy never succeeds in distribution (train longer?)"
+                if not good
+                else "with fewer, the thresholds are infinite and FAIL never alarms"
+            )
             raise RuntimeError(
-                f"no successful calibration rollout in {calib['path']}: the policy never "
-                "succeeds in distribution, so thresholds cannot be calibrated (train longer?)"
+                f"{len(good)} successful calibration rollouts in {calib['path']} (of "
+                f"calibration_rollouts={cfg.calibration_rollouts}); conformal thresholds at "
+                f"alpha={cfg.alpha} need at least {need}: {why}. Raise calibration_rollouts "
+                "(or alpha)"
             )
         scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
         path = calibrate(scores, cfg.alpha).save(d / "thresholds.json")
@@ -344,7 +364,8 @@ def _scores_stage(
                 }
             )
         path = d / "scores.safetensors"
-        save_file(tensors, str(path), metadata={"episodes": json.dumps(meta)})
+        episodes = {"episodes": json.dumps(meta)}
+        atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=episodes))
         return {"path": str(path), "episodes": len(meta)}
 
     return cache.run(f"scores-seed{seed}", inputs, make)
