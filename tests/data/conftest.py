@@ -19,7 +19,9 @@ def ckpt(tmp_path_factory):
     policy = ChunkedFlowPolicy(cfg, norm).eval()
     fp = save_policy(policy, root / "ckpt")
     stats = LLMDStatistics.fit(
-        [policy.last_layer_features(torch.randn(256, 42))], checkpoint_fingerprint=fp
+        [policy.last_layer_features(torch.randn(256, 42))],
+        checkpoint_fingerprint=fp,
+        noise_seed=cfg.noise_seed,
     )
     stats.save(root / "stats.safetensors")
     return root / "ckpt", root / "stats.safetensors"

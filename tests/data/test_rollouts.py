@@ -40,7 +40,7 @@ def test_collect_stores_complete_scored_episodes(ckpt, tmp_path):
         assert doc["detectors"].keys() == {"llmd", "acc"}
         assert doc["n"] == sum(e.success for e in episodes)
     else:
-        with pytest.raises(ValueError, match="no successful episode"):
+        with pytest.raises(ValueError, match="0 successful episode"):
             calibrate_cmd.run()
 
 
@@ -91,6 +91,45 @@ def test_killed_collection_resumes_without_loss_or_duplicates(ckpt, tmp_path):
     episodes = load_rollouts(out)
     assert [e.index for e in episodes] == list(range(6))
     assert len({e.seed for e in episodes}) == 6
+    # Bit for bit what an uninterrupted run gives, although the resumed episodes ran in
+    # another order after other episodes in their worker (resets depend on nothing before).
+    whole = tmp_path / "whole"
+    collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=6, out=whole), progress=False)
+    for a, b in zip(episodes, load_rollouts(whole), strict=True):
+        assert a.seed == b.seed and a.success == b.success
+        assert a.steps.keys() == b.steps.keys()
+        for key in a.steps:
+            assert torch.equal(a.steps[key], b.steps[key]), (a.index, key)
+
+
+def test_resume_with_padding_keeps_exactly_the_requested_episodes(ckpt, tmp_path):
+    path, stats = ckpt
+    out = tmp_path / "r"
+    cfg = CollectConfig(ckpt=path, stats=stats, episodes=2, workers=2, out=out)
+    collect_rollouts(cfg, progress=False)
+    (out / "episodes" / "ep_abc.safetensors").write_bytes(b"stray file")  # ignored, not counted
+    collect_rollouts(
+        CollectConfig(ckpt=path, stats=stats, episodes=5, workers=2, out=out), progress=False
+    )  # 3 to do on 2 workers: one padded slot, not stored
+    assert [e.index for e in load_rollouts(out)] == [0, 1, 2, 3, 4]
+
+
+def test_resume_with_other_acc_settings_or_thresholds_is_refused(ckpt, tmp_path):
+    path, stats = ckpt
+    out = tmp_path / "r"
+    collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=1, out=out), progress=False)
+    before = (out / "episodes" / "ep_000000.safetensors").read_bytes()
+    with pytest.raises(ValueError, match=r"acc=.*\(now .*0\.02"):
+        collect_rollouts(
+            CollectConfig(ckpt=path, stats=stats, episodes=2, out=out, v_min=0.02),
+            progress=False,
+        )
+    with pytest.raises(ValueError, match="base_seed='0' \\(now '3'\\)"):
+        collect_rollouts(
+            CollectConfig(ckpt=path, stats=stats, episodes=2, out=out, seed=3), progress=False
+        )
+    assert (out / "episodes" / "ep_000000.safetensors").read_bytes() == before
+    assert len(load_rollouts(out)) == 1
 
 
 def test_bad_inputs_are_clear_errors_and_leave_data_untouched(ckpt, tmp_path):
@@ -106,7 +145,9 @@ def test_bad_inputs_are_clear_errors_and_leave_data_untouched(ckpt, tmp_path):
         )
     out = tmp_path / "r"
     collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=1, out=out), progress=False)
-    with pytest.raises(ValueError, match="holds rollouts with suite='id', not 'layout'"):
+    with pytest.raises(
+        ValueError, match=r"other settings \(ep_000000.*suite='id' \(now 'layout'\)"
+    ):
         collect_rollouts(
             CollectConfig(ckpt=path, stats=stats, suite="layout", episodes=1, out=out),
             progress=False,

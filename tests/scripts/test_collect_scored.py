@@ -31,8 +31,9 @@ def test_collect_scored_holds_position_after_an_alarm(tmp_path):
     LLMDStatistics.fit(
         [policy.last_layer_features(torch.randn(256, 42))], checkpoint_fingerprint=fp
     ).save(tmp_path / "stats.safetensors")
-    # Thresholds at -1: every step alarms, so the reaction must engage from the second query.
-    calibrate({"llmd": [[-1.0]], "acc": [[-1.0]]}, alpha=0.5).save(tmp_path / "t.json")
+    # Thresholds at 0: every step alarms (LLMD > 0), so the reaction must engage from the second
+    # query.
+    calibrate({"llmd": [[0.0]], "acc": [[0.0]]}, alpha=0.5).save(tmp_path / "t.json")
     script = load_script()
     summary = script.main(
         [

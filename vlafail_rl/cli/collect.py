@@ -5,8 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlafail_rl.calibration import calibrate
-from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, load_rollouts
+from vlafail_rl._io import check_output_file
+from vlafail_rl.data.rollouts import (
+    CollectConfig,
+    calibrate_rollouts,
+    collect_rollouts,
+    load_rollouts,
+)
 
 Collect = CollectConfig
 
@@ -30,21 +35,15 @@ class Calibrate:
     bonferroni: bool = False
     """Split alpha between LLMD and ACC so that FAIL's false-alarm rate stays below alpha."""
 
+    def __post_init__(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"--alpha must lie in (0, 1), got {self.alpha!r}")
+
     def run(self) -> Path:
+        out = check_output_file(self.out or self.rollouts / "thresholds.json", "--out")
         episodes = load_rollouts(self.rollouts)
-        if not episodes:
-            raise ValueError(f"{self.rollouts} holds no episode")
-        suites = {e.meta.get("suite") for e in episodes}
-        if suites != {"id"}:
-            raise ValueError(
-                f"calibration needs in-distribution rollouts, got suites {sorted(suites)}"
-            )
-        good = [e for e in episodes if e.success]
-        if not good:
-            raise ValueError(f"no successful episode among the {len(episodes)} in {self.rollouts}")
-        scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
-        ts = calibrate(scores, self.alpha, alpha_split="bonferroni" if self.bonferroni else "none")
-        return ts.save(self.out or self.rollouts / "thresholds.json")
+        ts = calibrate_rollouts(episodes, self.alpha, self.bonferroni, source=self.rollouts)
+        return ts.save(out)
 
 
 def main_calibrate(cmd: Calibrate) -> None:
@@ -69,6 +68,14 @@ class Score:
     calibration: Path | None = None
     """Collection whose successful episodes set ACE's cell size (default: the rollouts)."""
     seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.samples < 2:
+            raise ValueError(
+                f"--samples must be >= 2 (the baselines compare samples), got {self.samples}"
+            )
+        if not self.ace_alpha > 0:
+            raise ValueError(f"--ace-alpha must be positive, got {self.ace_alpha!r}")
 
 
 def main_score(cmd: Score) -> None:

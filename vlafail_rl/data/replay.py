@@ -16,13 +16,13 @@ Scores are written back into each episode file (atomic rewrite; the other tensor
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
 from tqdm.auto import tqdm
 
+from vlafail_rl._io import OutputLock, atomic_write
 from vlafail_rl.data.rollouts import Episode, load_rollouts
 from vlafail_rl.detectors import ace_cell_size, ace_scores, stac_scores
 from vlafail_rl.policies import ChunkedFlowPolicy, load_policy
@@ -81,6 +81,8 @@ def score_rollouts(
         ValueError: for an unknown detector, a checkpoint other than the one that collected
             the rollouts, or calibration rollouts without a successful episode.
     """
+    if samples < 2:
+        raise ValueError(f"samples must be >= 2 (the baselines compare samples), got {samples}")
     unknown = sorted(set(detectors) - set(BASELINES))
     if unknown:
         raise ValueError(f"unknown baseline detectors {unknown}; valid: {', '.join(BASELINES)}")
@@ -101,11 +103,11 @@ def score_rollouts(
             torch.cat([e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in calib]),
             ace_alpha,
         )
-    for e in tqdm(episodes, desc="replay baselines", unit="ep", disable=not progress):
-        scores = replay_scores(policy, e, tuple(detectors), samples, cell, seed + e.index)
-        tensors = {**e.steps, **scores}
-        path = Path(rollouts) / "episodes" / f"ep_{e.index:06d}.safetensors"
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata={**e.meta, "baseline_samples": str(samples)})
-        os.replace(tmp, path)
+    with OutputLock(rollouts, "vlafail score"):
+        for e in tqdm(episodes, desc="replay baselines", unit="ep", disable=not progress):
+            scores = replay_scores(policy, e, tuple(detectors), samples, cell, seed + e.index)
+            tensors = {**e.steps, **scores}
+            meta = {**e.meta, "baseline_samples": str(samples)}
+            # back into the very file it was read from (its index is its file name)
+            atomic_write(e.path, lambda tmp, t=tensors, m=meta: save_file(t, str(tmp), metadata=m))
     return len(episodes)

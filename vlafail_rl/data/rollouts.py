@@ -20,8 +20,9 @@ import functools
 import importlib.util
 import json
 import logging
-import os
-from dataclasses import dataclass
+import math
+import re
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,13 +32,19 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
+from vlafail_rl._io import OutputLock, atomic_write, check_output_dir
+
 __all__ = [
     "BACKENDS",
     "CollectConfig",
     "Episode",
+    "calibrate_rollouts",
     "collect_rollouts",
+    "episode_files",
     "episode_seed",
+    "load_episode",
     "load_rollouts",
+    "threshold_binding",
 ]
 
 logger = logging.getLogger(__name__)
@@ -93,6 +100,12 @@ class CollectConfig:
     None starts a local Ray instance with --workers CPUs."""
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.v_min, (int, float)) and math.isfinite(self.v_min)) or (
+            self.v_min <= 0
+        ):
+            raise ValueError(f"v_min must be a positive number (metres), got {self.v_min!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema (ACC's smoothing factor) must lie in [0, 1), got {self.ema!r}")
         if self.episodes < 1 or self.workers < 1:
             raise ValueError(
                 f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}"
@@ -111,13 +124,14 @@ class CollectConfig:
 
 @dataclass
 class Episode:
-    """One stored scored episode."""
+    """One stored scored episode; ``index`` comes from its file name, ``path``."""
 
     index: int
     seed: int
     success: bool
     steps: dict[str, torch.Tensor]
     meta: dict[str, str]
+    path: Path | None = field(default=None, compare=False)
 
     @property
     def failed(self) -> bool:
@@ -136,18 +150,13 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     env = ManiSkillEnv(
         c["task"], c["suite"], chunk=ChunkConfig(c["H"], c["R"]), seed_schedule=schedule
     )
-    # The Ray backend ships the loaded statistics and thresholds (cluster nodes need not share
-    # a file system with the driver); the process backend passes their paths.
-    stats = c["stats"]
-    if isinstance(stats, LLMDStatistics):
-        stats.check_compatible(fingerprint=c["fingerprint"])
-    else:
-        stats = LLMDStatistics.load(stats, expected_fingerprint=c["fingerprint"])
+    # The driver loads and checks the statistics and thresholds once and ships the objects,
+    # so workers (Ray nodes included) need no shared file system and read no file.
+    stats: LLMDStatistics = c["stats"]
+    stats.check_compatible(fingerprint=c["fingerprint"])
     transforms = [LLMDScore(stats), ACCScore(executed=c["R"], v_min=c["v_min"], alpha=c["ema"])]
-    thresholds = c["thresholds"]
-    if thresholds:
-        if not isinstance(thresholds, ThresholdSet):
-            thresholds = ThresholdSet.load(thresholds, require=["llmd", "acc"])
+    thresholds: ThresholdSet | None = c["thresholds"]
+    if thresholds is not None:
         transforms.append(FailureMonitor(thresholds))
     return TransformedEnv(env, Compose(*transforms))
 
@@ -202,8 +211,23 @@ def _ray_collector(
     return collector
 
 
-def _done_indices(out: Path) -> set[int]:
-    return {int(p.stem.split("_")[1]) for p in (out / "episodes").glob("ep_*.safetensors")}
+_EPISODE_FILE = re.compile(r"ep_(\d{6,})\.safetensors")
+
+
+def episode_files(out: str | Path) -> dict[int, Path]:
+    """The episode files of a collection by index (from the file name), in index order.
+
+    Files in ``episodes/`` that do not match ``ep_<index>.safetensors`` are ignored with a
+    warning.
+    """
+    found: dict[int, Path] = {}
+    for p in sorted((Path(out) / "episodes").glob("*.safetensors")):
+        m = _EPISODE_FILE.fullmatch(p.name)
+        if m is None:
+            logger.warning("ignoring %s: not an episode file name (ep_<index>.safetensors)", p)
+            continue
+        found[int(m.group(1))] = p
+    return dict(sorted(found.items()))
 
 
 def _write_episode(out: Path, index: int, traj: Any, meta: dict[str, str]) -> None:
@@ -214,23 +238,27 @@ def _write_episode(out: Path, index: int, traj: Any, meta: dict[str, str]) -> No
     success = bool(traj.get(("next", "success"))[-1].reshape(-1)[0])
     seed = int(traj.get("episode_seed")[0].reshape(-1)[0])
     path = out / "episodes" / f"ep_{index:06d}.safetensors"
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(
-        tensors,
-        str(tmp),
-        metadata={**meta, "index": str(index), "seed": str(seed), "success": json.dumps(success)},
-    )
-    os.replace(tmp, path)
+    meta = {**meta, "index": str(index), "seed": str(seed), "success": json.dumps(success)}
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
 
 def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
-    """Collects (or completes) ``cfg.episodes`` scored episodes into ``cfg.out``."""
-    from torchrl.collectors import Collector, MultiSyncCollector
+    """Collects (or completes) exactly ``cfg.episodes`` scored episodes into ``cfg.out``.
 
-    import vlafail_rl
+    One writer per folder: ``cfg.out`` is locked for the whole collection. The LLMD
+    statistics must belong to the checkpoint (fingerprint, prior-noise seed, feature shape)
+    and the thresholds to the checkpoint, the statistics and the ACC settings. A resumed
+    collection must have been started with the same settings: a difference is an error that
+    names it, and nothing stored is touched.
+
+    Raises:
+        ValueError: naming the file or setting, for any mismatch or bad input.
+        OutputBusyError: if another process writes ``cfg.out``.
+    """
     from vlafail_rl.envs import get_suite, get_task
-    from vlafail_rl.policies import FlowPolicyActor, load_policy
+    from vlafail_rl.policies import load_policy
 
+    out = check_output_dir(cfg.out, "--out")
     spec = get_task(cfg.task)
     get_suite(cfg.task, cfg.suite)
     policy, meta = load_policy(cfg.ckpt)
@@ -239,50 +267,126 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
             f"{cfg.ckpt} is an RGB policy (image_size={policy.config.image_size}); scored "
             "collection supports state-observation policies only for now"
         )
-    out = Path(cfg.out)
-    (out / "episodes").mkdir(parents=True, exist_ok=True)
     c = policy.config
-    queries = spec.horizon // c.executed
-    store_meta = {
-        "task": spec.name,
+    stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"])
+    store_meta = collection_meta(cfg, spec.name, c, meta, stats)
+    if thresholds is not None:
+        store_meta["thresholds"] = thresholds.digest()
+    with OutputLock(out, f"vlafail collect {spec.name}/{cfg.suite}"):
+        (out / "episodes").mkdir(parents=True, exist_ok=True)
+        for stale in (out / "episodes").glob(".ep_*.tmp"):  # left by a killed writer
+            stale.unlink()
+        _check_same_collection(out, store_meta)
+        todo = [i for i in range(cfg.episodes) if i not in episode_files(out)]
+        if todo:
+            _collect(
+                cfg, policy, stats, thresholds, meta["fingerprint"], store_meta, todo, progress
+            )
+    return out
+
+
+def collection_meta(
+    cfg: CollectConfig, task: str, policy_config: Any, ckpt_meta: dict[str, Any], stats: Any
+) -> dict[str, str]:
+    """What every episode file of a collection records about how it was collected."""
+    import vlafail_rl
+    from vlafail_rl.envs import get_task
+
+    return {
+        "task": task,
         "suite": cfg.suite,
         "checkpoint": str(cfg.ckpt),
-        "fingerprint": meta["fingerprint"],
+        "fingerprint": ckpt_meta["fingerprint"],
         "noise": cfg.noise,
-        "horizon_queries": str(queries),
+        "horizon_queries": str(get_task(task).horizon // policy_config.executed),
         "base_seed": str(cfg.seed),
+        "llmd_stats": stats.digest(),
+        "acc": json.dumps(acc_settings(cfg, policy_config.chunk_length), sort_keys=True),
+        "thresholds": "none",
         "vlafail_rl": vlafail_rl.__version__,
     }
-    _check_same_collection(out, store_meta)
-    todo = [i for i in range(cfg.episodes) if i not in _done_indices(out)]
-    if not todo:
-        return out
+
+
+def acc_settings(cfg: CollectConfig, chunk_length: int) -> dict[str, Any]:
+    """The ACC settings scores (and so thresholds) depend on."""
+    return {"chunk_length": chunk_length, "v_min": cfg.v_min, "ema": cfg.ema}
+
+
+def threshold_binding(episode_meta: dict[str, str]) -> dict[str, Any]:
+    """What thresholds calibrated on a collection are valid for, from its episodes' metadata:
+    the checkpoint, the LLMD statistics and the ACC settings."""
+    try:
+        return {
+            "checkpoint": episode_meta["fingerprint"],
+            "llmd_stats": episode_meta["llmd_stats"],
+            "acc": json.loads(episode_meta["acc"]),
+        }
+    except (KeyError, json.JSONDecodeError) as err:
+        raise ValueError(
+            f"the episode metadata lacks what thresholds are bound to ({err}); recollect "
+            "the calibration rollouts with this version"
+        ) from None
+
+
+def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> tuple[Any, Any]:
+    from vlafail_rl.calibration import ThresholdSet
+    from vlafail_rl.detectors import LLMDStatistics
+
+    c = policy.config
+    stats = LLMDStatistics.load(
+        cfg.stats,
+        expected_fingerprint=fingerprint,
+        expected_shape=(c.chunk_length, c.width),
+        expected_noise_seed=c.noise_seed,
+    )
+    if cfg.thresholds is None:
+        return stats, None
+    binding = {
+        "checkpoint": fingerprint,
+        "llmd_stats": stats.digest(),
+        "acc": acc_settings(cfg, c.chunk_length),
+    }
+    thresholds = ThresholdSet.load(cfg.thresholds, require=["llmd", "acc"], expected=binding)
+    return stats, thresholds
+
+
+def _collect(
+    cfg: CollectConfig,
+    policy: Any,
+    stats: Any,
+    thresholds: Any,
+    fingerprint: str,
+    store_meta: dict[str, str],
+    todo: list[int],
+    progress: bool,
+) -> None:
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    from vlafail_rl.policies import FlowPolicyActor
+
+    out = Path(cfg.out)
+    c = policy.config
+    queries = int(store_meta["horizon_queries"])
     w = min(cfg.workers, len(todo))
     per_worker = -(-len(todo) // w)
     # Pad every worker to the same count (sync collectors step all workers alike); padded
-    # slots are real extra episodes with indices past the request, kept like any other.
+    # slots run episodes past the request, which are not stored: a collection holds exactly
+    # the requested episodes.
     extra = iter(range(cfg.episodes, cfg.episodes + w * per_worker))
     slots = todo + [next(extra) for _ in range(w * per_worker - len(todo))]
     assignment = [slots[k::w] for k in range(w)]
     seed_to_index = {episode_seed(cfg.seed, i): i for i in slots}
     env_cfg: dict[str, Any] = {
-        "task": spec.name,
+        "task": store_meta["task"],
         "suite": cfg.suite,
         "H": c.chunk_length,
         "R": c.executed,
-        "stats": str(cfg.stats),
-        "fingerprint": meta["fingerprint"],
-        "thresholds": None if cfg.thresholds is None else str(cfg.thresholds),
+        "stats": stats,
+        "fingerprint": fingerprint,
+        "thresholds": thresholds,
         "v_min": cfg.v_min,
         "ema": cfg.ema,
     }
-    if cfg.backend == "ray":
-        from vlafail_rl.calibration import ThresholdSet
-        from vlafail_rl.detectors import LLMDStatistics
-
-        env_cfg["stats"] = LLMDStatistics.load(cfg.stats, expected_fingerprint=meta["fingerprint"])
-        if cfg.thresholds is not None:
-            env_cfg["thresholds"] = ThresholdSet.load(cfg.thresholds, require=["llmd", "acc"])
     makers = [
         functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])
         for a in assignment
@@ -310,7 +414,10 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
             **quiet,
         )
     bar = tqdm(
-        total=len(todo), desc=f"collect {spec.name}/{cfg.suite}", unit="ep", disable=not progress
+        total=len(todo),
+        desc=f"collect {store_meta['task']}/{cfg.suite}",
+        unit="ep",
+        disable=not progress,
     )
     try:
         for batch in collector:
@@ -320,24 +427,41 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
                 if not bool((seeds == seeds[0]).all()) or not bool(traj.get(("next", "done"))[-1]):
                     raise RuntimeError("a collected batch is not one whole episode; this is a bug")
                 index = seed_to_index[int(seeds[0])]
-                _write_episode(out, index, traj, store_meta)
                 if index < cfg.episodes:
+                    _write_episode(out, index, traj, store_meta)
                     bar.update(1)
     finally:
         collector.shutdown()
         bar.close()
-    return out
+
+
+_SAME_COLLECTION = (
+    "task",
+    "suite",
+    "fingerprint",
+    "noise",
+    "base_seed",
+    "horizon_queries",
+    "llmd_stats",
+    "acc",
+    "thresholds",
+)
 
 
 def _check_same_collection(out: Path, meta: dict[str, str]) -> None:
-    for path in sorted((out / "episodes").glob("ep_*.safetensors"))[:1]:
+    """Refuses to add episodes to a folder collected with other settings, naming them."""
+    for path in episode_files(out).values():
         have = _read_meta(path)
-        for key in ("task", "suite", "fingerprint", "noise", "base_seed"):
-            if have.get(key) != meta[key]:
-                raise ValueError(
-                    f"{out} holds rollouts with {key}={have.get(key)!r}, not {meta[key]!r}; use "
-                    "another --out (existing episodes are left untouched)"
-                )
+        diffs = [
+            f"{key}={have.get(key)!r} (now {meta[key]!r})"
+            for key in _SAME_COLLECTION
+            if have.get(key) != meta[key]
+        ]
+        if diffs:
+            raise ValueError(
+                f"{out} holds rollouts collected with other settings ({path.name}: "
+                f"{', '.join(diffs)}); use another --out (existing episodes are left untouched)"
+            )
 
 
 def _read_meta(path: Path) -> dict[str, str]:
@@ -348,25 +472,87 @@ def _read_meta(path: Path) -> dict[str, str]:
         raise ValueError(f"rollout file {path} is corrupt or truncated: {err}") from None
 
 
+def load_episode(path: str | Path) -> Episode:
+    """One stored episode file, read as untrusted input.
+
+    Raises:
+        ValueError: naming the file, if it is corrupt or truncated, its metadata is missing
+            or malformed, its stored index disagrees with its file name, or a score or
+            observation holds NaN.
+    """
+    path = Path(path)
+    m = _EPISODE_FILE.fullmatch(path.name)
+    if m is None:
+        raise ValueError(f"{path} is not an episode file name (ep_<index>.safetensors)")
+    index = int(m.group(1))
+    meta = _read_meta(path)
+    try:
+        steps = load_file(str(path))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"rollout file {path} is corrupt or truncated: {err}") from None
+    try:
+        seed, success = int(meta["seed"]), json.loads(meta["success"])
+        stored = int(meta.get("index", index))
+    except (KeyError, ValueError) as err:
+        raise ValueError(f"rollout file {path} has missing or malformed metadata: {err}") from None
+    if not isinstance(success, bool):
+        raise ValueError(f"rollout file {path}: success must be true or false, got {success!r}")
+    if stored != index:
+        raise ValueError(
+            f"rollout file {path} records index {stored}, but its name says {index}: it was "
+            "renamed or copied from another collection"
+        )
+    for key, t in steps.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"rollout file {path}: {key!r} holds NaN or inf")
+    return Episode(index, seed, success, steps, meta, path)
+
+
 def load_rollouts(path: str | Path, limit: int | None = None) -> list[Episode]:
-    """All stored episodes of a collection, in index order.
+    """All stored episodes of a collection, in index order (indices from the file names).
 
     Raises:
         FileNotFoundError: without an ``episodes/`` directory.
-        ValueError: naming the first corrupt or truncated episode file.
+        ValueError: naming the first invalid episode file (see :func:`load_episode`).
     """
     path = Path(path)
-    files = sorted((path / "episodes").glob("ep_*.safetensors"))
     if not (path / "episodes").is_dir():
         raise FileNotFoundError(f"no rollouts in {path} (expected an episodes/ directory)")
-    episodes = []
-    for f in files[:limit]:
-        meta = _read_meta(f)
-        try:
-            steps = load_file(str(f))
-        except (SafetensorError, OSError) as err:
-            raise ValueError(f"rollout file {f} is corrupt or truncated: {err}") from None
-        episodes.append(
-            Episode(int(meta["index"]), int(meta["seed"]), json.loads(meta["success"]), steps, meta)
+    files = list(episode_files(path).values())
+    return [load_episode(f) for f in files[:limit]]
+
+
+def calibrate_rollouts(
+    episodes: list[Episode], alpha: float, bonferroni: bool = False, source: object = "the rollouts"
+) -> Any:
+    """Thresholds for LLMD, ACC and FAIL from the successful episodes of one ID collection,
+    bound to the checkpoint, LLMD statistics and ACC settings that collected them.
+
+    Raises:
+        ValueError: for non-ID or mixed collections, or fewer successful episodes than
+            ``alpha`` needs for a finite threshold (saying how many are needed).
+    """
+    from dataclasses import replace
+
+    from vlafail_rl.calibration import calibrate, min_calibration_size
+
+    if not episodes:
+        raise ValueError(f"{source} holds no episode")
+    suites = {e.meta.get("suite") for e in episodes}
+    if suites != {"id"}:
+        raise ValueError(f"calibration needs in-distribution rollouts, got suites {sorted(suites)}")
+    bindings = {json.dumps(threshold_binding(e.meta), sort_keys=True) for e in episodes}
+    if len(bindings) > 1:
+        raise ValueError(f"{source} mixes episodes of different checkpoints or detector settings")
+    good = [e for e in episodes if e.success]
+    a = alpha / 2 if bonferroni else alpha
+    need = min_calibration_size(a)
+    if len(good) < need:
+        raise ValueError(
+            f"{source}: {len(good)} successful episode(s) of {len(episodes)}, but alpha={a:g} "
+            f"needs at least {need} for a finite threshold (with fewer, FAIL never alarms); "
+            "collect more calibration rollouts or raise --alpha"
         )
-    return episodes
+    scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
+    ts = calibrate(scores, alpha, alpha_split="bonferroni" if bonferroni else "none")
+    return replace(ts, bound_to=threshold_binding(episodes[0].meta))
