@@ -22,9 +22,13 @@ from pathlib import Path
 
 import tyro
 
-from vlafail_rl.calibration import calibrate
 from vlafail_rl.data.demos import DemoConfig, generate_demos
-from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, load_rollouts
+from vlafail_rl.data.rollouts import (
+    CollectConfig,
+    calibrate_rollouts,
+    collect_rollouts,
+    load_rollouts,
+)
 from vlafail_rl.training import PolicyArch, TrainConfig, fit_llmd_from_files, train
 
 
@@ -83,7 +87,8 @@ def main(argv: list[str] | None = None) -> dict:
             seed=1,
         )
     )
-    good = [e for e in load_rollouts(calib) if e.success]
+    episodes = load_rollouts(calib)
+    good = [e for e in episodes if e.success]
     result = {
         "checkpoint": str(ckpt),
         "stats": str(stats),
@@ -91,16 +96,12 @@ def main(argv: list[str] | None = None) -> dict:
         "calibration_successes": len(good),
         "thresholds": None,
     }
-    if not good:
-        print(
-            f"no successful calibration rollout among {args.calibration_episodes}: the policy "
-            "never succeeds in distribution, so thresholds cannot be calibrated; train longer "
-            "or on more demos",
-            file=sys.stderr,
-        )
+    try:
+        thresholds = calibrate_rollouts(episodes, args.alpha, source=calib)
+    except ValueError as err:  # too few successes for alpha: say so, keep what was made
+        print(f"thresholds not calibrated: {err}; train longer or on more demos", file=sys.stderr)
         return result
-    scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
-    path = calibrate(scores, args.alpha).save(args.out / "thresholds.json")
+    path = thresholds.save(args.out / "thresholds.json")
     result["thresholds"] = str(path)
     print(
         f"policy {ckpt} (ID success {summary['id_success']:.0%}), LLMD statistics {stats}, "

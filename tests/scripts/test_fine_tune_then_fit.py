@@ -44,6 +44,8 @@ def test_fine_tune_then_fit_writes_policy_stats_and_thresholds(tmp_path, capsys)
             "1",
             "--calibration-episodes",
             "2",
+            "--alpha",
+            "0.5",
             "--wandb-mode",
             "disabled",
         ]
@@ -58,7 +60,8 @@ def test_fine_tune_then_fit_writes_policy_stats_and_thresholds(tmp_path, capsys)
     )
     if result["calibration_successes"]:
         ts = ThresholdSet.load(result["thresholds"], require=["llmd", "acc"])
+        assert ts.bound_to["checkpoint"] == checkpoint_fingerprint(ckpt)
         assert ts.detectors["llmd"].num_calibration == result["calibration_successes"]
     else:  # a 20-step policy usually never succeeds: the script says so instead of guessing
         assert result["thresholds"] is None
-        assert "no successful calibration rollout" in capsys.readouterr().err
+        assert "needs at least 1 for a finite threshold" in capsys.readouterr().err

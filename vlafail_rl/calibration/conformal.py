@@ -139,6 +139,17 @@ class ThresholdSet:
     """What the thresholds are valid for (checkpoint fingerprint, LLMD statistics digest,
     ACC settings, ...): scores computed otherwise are on another scale."""
 
+    def digest(self) -> str:
+        """A digest (16 hex digits) of the thresholds and what they are bound to."""
+        import hashlib
+
+        doc = {
+            "detectors": {n: d.to_json() for n, d in sorted(self.detectors.items())},
+            "fail": list(self.fail_members),
+            "bound_to": dict(self.bound_to),
+        }
+        return hashlib.sha256(_canonical(doc).encode()).hexdigest()[:16]
+
     def check_binding(self, expected: Mapping[str, Any], source: object = "the thresholds") -> None:
         """Raises a ValueError naming every entry of ``expected`` these thresholds differ in.
 

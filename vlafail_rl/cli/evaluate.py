@@ -15,9 +15,11 @@ threshold-free metrics, the OR rule at the thresholds).
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from vlafail_rl._io import atomic_write_text, check_output_file
 from vlafail_rl.cli.common import json_dumps
 from vlafail_rl.detectors import rank_fusion
 from vlafail_rl.metrics.summary import evaluate_detectors, format_table
@@ -45,16 +47,27 @@ class Evaluate:
         scores = doc["scores"]
         if not isinstance(scores, dict) or not scores:
             raise ValueError(f"{self.scores}: 'scores' must map detector names to episodes")
+        thresholds = doc.get("thresholds")
+        if thresholds is not None:
+            if not isinstance(thresholds, dict):
+                raise ValueError(f"{self.scores}: 'thresholds' must map detector names to numbers")
+            for name, value in thresholds.items():
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+                if not ok or not math.isfinite(value) or value < 0:
+                    raise ValueError(
+                        f"{self.scores}: the threshold of {name!r} must be a finite number >= 0, "
+                        f"got {value!r} (null marks a calibration with too few successes for "
+                        "alpha: recalibrate with more)"
+                    )
         fused = (
             rank_fusion(scores["llmd"], scores["acc"]) if {"llmd", "acc"} <= scores.keys() else None
         )
-        return evaluate_detectors(scores, doc["failed"], doc.get("thresholds"), fused)
+        return evaluate_detectors(scores, doc["failed"], thresholds, fused)
 
 
 def main(cmd: Evaluate) -> None:
     rows = cmd.run()
     print(format_table(rows))
     if cmd.output is not None:
-        cmd.output.parent.mkdir(parents=True, exist_ok=True)
-        cmd.output.write_text(json_dumps(rows) + "\n")
+        atomic_write_text(check_output_file(cmd.output, "--output"), json_dumps(rows) + "\n")
         print(f"\nMetrics written to {cmd.output}")

@@ -6,6 +6,7 @@ code).
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Sequence
 from typing import Annotated
@@ -58,24 +59,44 @@ _RUNNERS = {
 }
 
 
+_USER_ERRORS = (ValueError, OSError, RuntimeError, KeyError)
+"""Errors from bad input (arguments, files, a busy folder): one line, no traceback."""
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``vlafail`` console script."""
+    """Entry point of the ``vlafail`` console script.
+
+    Errors caused by bad input print one line naming the argument or file and exit with code
+    2; ``--debug`` (anywhere on the command line) or ``VLAFAIL_DEBUG=1`` shows the traceback.
+    """
     args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args or os.environ.get("VLAFAIL_DEBUG", "") not in ("", "0")
+    args = [a for a in args if a != "--debug"]
     if args[:1] == ["--version"]:
         print(f"vlafail-rl {__version__}")
         return 0
-    cmd = tyro.cli(
-        Command,
-        args=args,
-        prog="vlafail",
-        description=f"vlafail-rl {__version__}: runtime failure detection (LLMD, ACC, FAIL) "
-        "for chunked flow-matching robot policies.",
-    )
-    setup_logging()
+    try:
+        cmd = tyro.cli(
+            Command,
+            args=args,
+            prog="vlafail",
+            description=f"vlafail-rl {__version__}: runtime failure detection (LLMD, ACC, FAIL) "
+            "for chunked flow-matching robot policies. Add --debug to any command for "
+            "tracebacks, --version for the version.",
+        )
+    except ValueError as err:  # a dataclass __post_init__ refusing an argument's value
+        if debug:
+            raise
+        print(f"vlafail: error: {err}", file=sys.stderr)
+        return 2
+    setup_logging(verbose=debug)
     try:
         _RUNNERS[type(cmd)](cmd)
-    except (ValueError, FileNotFoundError, RuntimeError) as err:
-        print(f"vlafail: error: {err}", file=sys.stderr)
+    except _USER_ERRORS as err:
+        if debug:
+            raise
+        msg = err.args[0] if isinstance(err, KeyError) and err.args else err
+        print(f"vlafail: error: {msg} (run with --debug for the traceback)", file=sys.stderr)
         return 2
     return 0
 

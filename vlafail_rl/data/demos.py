@@ -325,15 +325,12 @@ def _episode_path(out_dir: Path, seed: int) -> Path:
 
 
 def _write_episode(out_dir: Path, result: dict[str, Any], meta: dict[str, str]) -> None:
+    from vlafail_rl._io import atomic_write
+
     path = _episode_path(out_dir, result["seed"])
-    tmp = path.with_name(path.name + ".tmp")
     tensors = {k: v.contiguous() for k, v in result["tensors"].items()}
-    save_file(
-        tensors,
-        str(tmp),
-        metadata={**meta, "seed": str(result["seed"]), "length": str(result["length"])},
-    )
-    os.replace(tmp, path)
+    meta = {**meta, "seed": str(result["seed"]), "length": str(result["length"])}
+    atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
 
 def _log_failure(out_dir: Path, result: dict[str, Any]) -> None:
@@ -363,8 +360,17 @@ def generate_demos(cfg: DemoConfig, progress: bool = True) -> Path:
     Raises:
         RuntimeError: if ``max_seeds`` seeds were tried without reaching ``num`` demos.
         ValueError: if ``out_dir`` holds demos of another task, control mode, horizon, obs mode
-            or image size.
+            or image size, or is an existing file.
+        OutputBusyError: if another process writes ``out_dir``.
     """
+    from vlafail_rl._io import OutputLock, check_output_dir
+
+    check_output_dir(cfg.out_dir, "out_dir")
+    with OutputLock(cfg.out_dir, f"vlafail demos {cfg.task}"):
+        return _generate_demos(cfg, progress)
+
+
+def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
     spec = get_task(cfg.task)
     control_mode = cfg.control_mode or spec.control_mode
     horizon = int(cfg.horizon or spec.horizon)
@@ -553,7 +559,9 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
             "torch": torch.__version__,
         },
     }
-    (out / "dataset.json").write_text(json.dumps(doc, indent=2) + "\n")
+    from vlafail_rl._io import atomic_write_text
+
+    atomic_write_text(out / "dataset.json", json.dumps(doc, indent=2) + "\n")
     logger.info("dataset of %d demos written to %s", len(paths), final)
     return out
 

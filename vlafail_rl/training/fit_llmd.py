@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from vlafail_rl._io import check_output_file
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.detectors import LLMDStatistics
 from vlafail_rl.policies import ChunkedFlowPolicy, load_policy
@@ -62,6 +63,8 @@ def fit_llmd(
             raise ValueError(
                 f"pixels hold {pixels.shape[0]} images for {obs.shape[0]} observations"
             )
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     policy.eval()
     return LLMDStatistics.fit(
         _feature_batches(policy, obs, pixels, batch_size, progress),
@@ -85,6 +88,10 @@ def fit_llmd_from_files(
 
     RGB policies read the dataset's ``pixels`` too (an RGB demo dataset is required).
     """
+    name = "llmd_stats.safetensors" if token_wise else "llmd_stats_global.safetensors"
+    path = check_output_file(Path(out) if out is not None else Path(ckpt) / name, "--out")
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     policy, meta = load_policy(ckpt)
     dataset, doc = load_dataset(data)
     obs = torch.as_tensor(dataset["obs"]).reshape(-1, dataset["obs"].shape[-1])
@@ -100,8 +107,6 @@ def fit_llmd_from_files(
     stats = fit_llmd(
         policy, obs, meta["fingerprint"], lam, token_wise, batch_size, progress, pixels=pixels
     )
-    name = "llmd_stats.safetensors" if token_wise else "llmd_stats_global.safetensors"
-    path = Path(out) if out is not None else Path(ckpt) / name
     stats.save(path)
     logger.info("LLMD statistics over %d samples saved to %s", stats.num_samples, path)
     return path

@@ -27,6 +27,7 @@ from typing import Any
 import torch
 from tqdm.auto import tqdm
 
+from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.policies import (
     ChunkedFlowPolicy,
@@ -109,6 +110,14 @@ class TrainConfig:
             raise ValueError(
                 f"wandb_mode must be offline, online or disabled, got {self.wandb_mode!r}"
             )
+        check_output_dir(self.out, "--out")
+        if self.init_from is not None:
+            src, out = Path(self.init_from).resolve(), Path(self.out).resolve()
+            if out == src or out in src.parents:
+                raise ValueError(
+                    f"--init-from {self.init_from} lies inside --out {self.out}, whose "
+                    "checkpoint training replaces: choose another --out"
+                )
 
 
 def _lr_at(step: int, cfg: TrainConfig) -> float:
@@ -178,7 +187,15 @@ def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
 
 
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
-    """Trains, evaluates and saves; returns a summary (checkpoint path, fingerprint, metrics)."""
+    """Trains, evaluates and saves; returns a summary (checkpoint path, fingerprint, metrics).
+
+    ``cfg.out`` is locked for the whole run (one writer per folder).
+    """
+    with OutputLock(cfg.out, f"vlafail train {cfg.task}"):
+        return _train(cfg, progress)
+
+
+def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -248,7 +265,7 @@ def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
         "first_loss": history[0]["train/loss"],
         "last_loss": history[-1]["train/loss"],
     }
-    (cfg.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    atomic_write_text(cfg.out / "summary.json", json.dumps(summary, indent=2) + "\n")
     for lg in loggers:
         if hasattr(lg, "experiment") and hasattr(lg.experiment, "finish"):
             lg.experiment.finish()
