@@ -222,7 +222,10 @@ def _thresholds_stage(
             threshold at ``cfg.alpha`` (FAIL would never alarm), giving how many were found
             and how many are needed.
     """
+    from dataclasses import replace
+
     from vlafail_rl.calibration import calibrate, min_calibration_size
+    from vlafail_rl.data.rollouts import threshold_binding
 
     inputs = {"calibration": calib["key"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
 
@@ -242,7 +245,9 @@ def _thresholds_stage(
                 "(or alpha)"
             )
         scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
-        path = calibrate(scores, cfg.alpha).save(d / "thresholds.json")
+        # bound to the checkpoint, LLMD statistics and ACC settings that scored them
+        ts = replace(calibrate(scores, cfg.alpha), bound_to=threshold_binding(good[0].meta))
+        path = ts.save(d / "thresholds.json")
         return {"path": str(path), "num_calibration": len(good)}
 
     return cache.run("thresholds", inputs, make)
