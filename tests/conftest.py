@@ -1,9 +1,13 @@
-"""Shared pytest configuration: `gpu` tests skip where no CUDA device is present."""
+"""Shared pytest configuration: `gpu` tests skip where no CUDA device is present; a tiny
+policy checkpoint with its LLMD statistics for the tests of collection, files and the CLI."""
 
 from __future__ import annotations
 
 import pytest
 import torch
+
+from vlafail_rl.detectors import LLMDStatistics
+from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 
 
 def pytest_collection_modifyitems(config, items):
@@ -13,3 +17,21 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip_gpu)
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    """A tiny untrained PickCube policy checkpoint and LLMD statistics bound to it."""
+    root = tmp_path_factory.mktemp("ckpt")
+    torch.manual_seed(0)
+    cfg = FlowPolicyConfig(obs_dim=42, action_dim=4, width=32, depth=1, heads=2)
+    norm = Normalizer.fit(torch.randn(64, 42), torch.randn(64, 4) * 0.3)
+    policy = ChunkedFlowPolicy(cfg, norm).eval()
+    fp = save_policy(policy, root / "ckpt")
+    stats = LLMDStatistics.fit(
+        [policy.last_layer_features(torch.randn(256, 42))],
+        checkpoint_fingerprint=fp,
+        noise_seed=cfg.noise_seed,
+    )
+    stats.save(root / "stats.safetensors")
+    return root / "ckpt", root / "stats.safetensors"
