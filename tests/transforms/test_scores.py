@@ -144,3 +144,40 @@ def test_bad_inputs(policy, stats):
     with pytest.raises(ValueError, match="needs an env with chunk execution"):
         plain.rollout(1)
     plain.close()
+
+
+def test_llmd_features_in_the_spec_so_check_env_specs_and_random_rollouts_pass(stats):
+    env = TransformedEnv(
+        ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0),
+        Compose(LLMDScore(stats), ACCScore(executed=8)),
+    )
+    spec = env.full_action_spec["llmd_features"]
+    assert spec.shape == (16, stats.feature_dim) and spec.dtype == torch.float32
+    check_env_specs(env, seed=0)
+    td = env.rollout(3)  # a random policy: rand_action draws the features too
+    assert td["llmd_features"].shape == (3, 16, stats.feature_dim)
+    score = td["next", "llmd_score"].squeeze(-1)
+    assert torch.isfinite(score).all() and (score > 0).all()
+    torch.testing.assert_close(score, stats.score(td["llmd_features"]).float())
+    env.close()
+
+
+def test_llmd_features_spec_outside_a_parallel_env(stats):
+    env = TransformedEnv(
+        ParallelEnv(2, MAKE), Compose(LLMDScore(stats), ACCScore(executed=8, v_min=1e-2))
+    )
+    assert env.full_action_spec["llmd_features"].shape == (2, 16, stats.feature_dim)
+    check_env_specs(env, seed=0)
+    env.close()
+
+
+def test_llmd_features_spec_takes_h_from_the_chunk_when_the_statistics_lack_it():
+    fitted = LLMDStatistics.fit([torch.randn(64, 16, 8)], token_wise=False)
+    unknown = LLMDStatistics(fitted.mean, fitted.covariance, token_wise=False, num_tokens=0)
+    env = TransformedEnv(MAKE(seed=0), LLMDScore(unknown))
+    assert env.full_action_spec["llmd_features"].shape == (16, 8)
+    env.close()
+    plain = TransformedEnv(ManiSkillEnv("PickCube", seed=0, horizon=8), LLMDScore(unknown))
+    with pytest.raises(ValueError, match="cannot tell the number of feature tokens"):
+        _ = plain.full_action_spec
+    plain.close()

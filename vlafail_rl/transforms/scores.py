@@ -18,7 +18,9 @@ Append them to the environment of a collector::
   episode alarm and the first alarm step, for FAIL (the OR of its members) or one detector.
 
 State lives in each transform and is reset per env on (partial) resets; every key written is
-declared in the observation spec, and key names are constructor arguments.
+declared in the observation spec, the LLMD features read in the action spec (the policy writes
+them with the action, so ``check_env_specs``, ``rand_step`` and ``rollout()`` without a policy
+work on scored envs), and key names are constructor arguments.
 """
 
 from __future__ import annotations
@@ -48,7 +50,9 @@ class LLMDScore(Transform):
 
     Args:
         stats: fitted :class:`~vlafail_rl.detectors.LLMDStatistics`.
-        features_key: where the policy module wrote its features ``[*, H, F]``.
+        features_key: where the policy module wrote its features ``[*, H, F]``; declared in
+            the action spec (float32, F and H from the statistics, H from the env's chunk
+            where the statistics do not record it), so that random actions include features.
         score_key: where the score goes (``[*, 1]`` float, in the step's ``next`` data; 0 at
             reset, before any query).
         expected_fingerprint: if given, the policy checkpoint the statistics must belong to.
@@ -108,6 +112,36 @@ class LLMDScore(Transform):
             (*observation_spec.shape, 1), device=observation_spec.device
         )
         return observation_spec
+
+    def _feature_shape(self, action_spec: Composite) -> tuple[int, int]:
+        """``(H, F)`` of the features: F from the statistics; H from them too where they know
+        it, else the env's chunk length (the policy writes one feature token per action)."""
+        stats = self.stats
+        tokens = stats.num_tokens or (stats.mean.shape[0] if stats.token_wise else 0)
+        if not tokens:
+            action = action_spec.get("action", None) if action_spec is not None else None
+            if action is None or len(action.shape) < len(action_spec.shape) + 2:
+                raise ValueError(
+                    "LLMDScore cannot tell the number of feature tokens H: the statistics do "
+                    "not record it (global statistics with num_tokens=0) and the env's action "
+                    "is not a chunk [*, H, D]"
+                )
+            tokens = int(action.shape[-2])
+        return int(tokens), int(stats.feature_dim)
+
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
+        """Declares the features among the step's inputs, as the policy writes them.
+
+        They sit in the action spec because the policy writes them next to the action at every
+        step: ``rand_action`` / ``rand_step`` (and so ``check_env_specs`` and ``rollout()``
+        without a policy) then draw random features, which give finite scores, and the key is
+        part of every spec-driven buffer. The base env ignores the entry.
+        """
+        h, f = self._feature_shape(action_spec)
+        action_spec[self.features_key] = Unbounded(
+            (*action_spec.shape, h, f), dtype=torch.float32, device=action_spec.device
+        )
+        return action_spec
 
 
 class ACCScore(Transform):
