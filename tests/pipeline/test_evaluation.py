@@ -3,6 +3,7 @@ the thresholds stage refuses a calibration set too small for alpha."""
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import replace
 from types import SimpleNamespace
@@ -115,12 +116,16 @@ def test_acc_ablation_variants_follow_the_definition():
         )
 
 
+_META = {"fingerprint": "ckpt-fp", "llmd_stats": "stats-fp", "acc": json.dumps({"ema": 0.9})}
+
+
 def _fake_calibration(monkeypatch, successes: int, failures: int) -> list:
     rng = np.random.default_rng(2)
     eps = [
         SimpleNamespace(
             success=k < successes,
             steps={d: torch.as_tensor(rng.random(rng.integers(3, 9))) for d in ("llmd", "acc")},
+            meta=dict(_META),
         )
         for k in range(successes + failures)
     ]
@@ -143,6 +148,7 @@ def test_calibration_set_too_small_for_alpha_fails_the_thresholds_stage(tmp_path
     for d in ("llmd", "acc"):
         assert ts[d] == _brute_threshold([e.steps[d].numpy() for e in good], 0.1)
     assert out["num_calibration"] == 15
+    assert ts.bound_to == {"checkpoint": "ckpt-fp", "llmd_stats": "stats-fp", "acc": {"ema": 0.9}}
 
 
 def test_no_successful_calibration_episode_fails_the_thresholds_stage(tmp_path, monkeypatch):
