@@ -12,7 +12,7 @@ from vlafail_rl.detectors import ACCConfig, ACCState, acc_scores, acc_step
 
 
 def brute_force_acc(chunks, r, o, v_min, alpha, velocity_norm):
-    """shared/spec/metrics.md, 1-based indices translated literally, plain Python floats."""
+    """docs/method.md, 1-based indices translated literally, plain Python floats."""
     t_len, _, d_len = chunks.shape
     raw = [0.0]
     for k in range(1, t_len):

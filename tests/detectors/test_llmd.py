@@ -12,7 +12,7 @@ from vlafail_rl.detectors import LLMDAccumulator, LLMDStatistics
 
 
 def brute_force_llmd(train: np.ndarray, test: np.ndarray, lam: float, token_wise: bool):
-    """Definition from shared/spec/metrics.md with numpy, explicit inverses, float64."""
+    """Definition from docs/method.md with numpy, explicit inverses, float64."""
     n, h, f = train.shape
     scores = np.zeros(test.shape[0])
     for b in range(test.shape[0]):

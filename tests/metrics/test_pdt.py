@@ -15,7 +15,7 @@ from vlafail_rl.metrics import aucpdt, pdt_curve
 
 
 def brute_force_pdt(scores, failed):
-    """Literal transcription of shared/spec/metrics.md, in exact rational arithmetic."""
+    """Literal transcription of docs/method.md, in exact rational arithmetic."""
     episodes = [list(map(float, e)) for e in scores]
     failed = [bool(f) for f in failed]
     n_failed = sum(failed)

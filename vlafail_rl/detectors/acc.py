@@ -13,7 +13,7 @@ step. With 1-based ``i``:
 Two forms compute the same numbers: :func:`acc_scores` over whole episodes (batched over any
 leading dimensions), and :class:`ACCState` with :func:`acc_step`, one policy query at a time
 with explicit per-env state, for the online TorchRL transform. Binding definition:
-``shared/spec/metrics.md``.
+``docs/method.md``.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@
   of the OR rule. (The paper's text says "minimum" of ranks with higher-is-safer ranks; with
   higher-is-failure scores, as here, the OR corresponds to the maximum.)
 
-Binding definition: ``shared/spec/metrics.md``.
+Binding definition: ``docs/method.md``.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Threshold-free and threshold-dependent failure-detection metrics (pure numpy).
 
-Definitions are binding in ``shared/spec/metrics.md``: AUCPR over episode maxima, AUCPDT over
+Definitions are binding in ``docs/method.md``: AUCPR over episode maxima, AUCPDT over
 the Pareto front of (precision, penalized detection time), threshold metrics at a calibrated
 threshold, and Student-t confidence intervals over seeds.
 """

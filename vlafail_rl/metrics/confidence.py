@@ -1,7 +1,7 @@
 """Confidence intervals over seeds (Student's t), without SciPy.
 
 ``mean +- t_{(1+c)/2, S-1} * sd / sqrt(S)`` with the sample standard deviation (ddof = 1), as
-``shared/spec/metrics.md`` fixes it. The t quantile comes from the regularised incomplete beta
+``docs/method.md`` fixes it. The t quantile comes from the regularised incomplete beta
 function (Lentz's continued fraction) inverted by bisection, accurate to ~1e-12.
 """
 

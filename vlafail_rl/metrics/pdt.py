@@ -1,6 +1,6 @@
 """Penalized detection time (PDT) curve and its area, AUCPDT.
 
-Definitions (binding: ``shared/spec/metrics.md``; the paper's Appendix "Penalized Detection
+Definitions (binding: ``docs/method.md``; the paper's Appendix "Penalized Detection
 Time"). For a threshold ``tau`` an episode is detected at its first step ``k`` with
 ``s[e][k] >= tau``; the PDT of a failed episode is ``k / T_e``, or 1 when it is not detected.
 ``PDT(tau)`` is the mean over failed episodes; precision is ``detected failed / detected`` (1

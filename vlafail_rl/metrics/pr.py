@@ -3,7 +3,7 @@
 An episode's score is its maximum step score ``M_e = max_k s[e][k]``; AUCPR is the average
 precision of ``M_e`` against the failure labels, ``sum_j (R_j - R_{j-1}) P_j`` over descending
 distinct thresholds, exactly as scikit-learn's ``average_precision_score`` (no trapezoidal
-interpolation). Binding definition: ``shared/spec/metrics.md``.
+interpolation). Binding definition: ``docs/method.md``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Threshold-dependent metrics at a fixed (calibrated) threshold.
 
 An episode is flagged at its first step whose score is strictly greater than the threshold
-(the calibrated alarm rule of ``shared/spec/metrics.md``; pass ``strict=False`` for ``>=``).
+(the calibrated alarm rule of ``docs/method.md``; pass ``strict=False`` for ``>=``).
 """
 
 from __future__ import annotations
