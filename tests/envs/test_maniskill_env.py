@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 
 import pytest
 import torch
@@ -279,3 +280,37 @@ def test_gpu_partial_reset_does_not_step_the_other_envs():
     after = env._env.get_state()
     torch.testing.assert_close(after[1:3], before[1:3], rtol=0, atol=0)
     env.close()
+
+
+# ------------------------------------------------------------------------ seeding
+def test_parallel_env_workers_do_not_share_a_seed_by_default():
+    make = functools.partial(ManiSkillEnv, "PickCube", chunk=CHUNK)
+    env = ParallelEnv(2, make)
+    td = env.reset()  # no set_seed: each worker drew its own base seed
+    assert td["episode_seed"][0] != td["episode_seed"][1]
+    assert not torch.equal(td["observation"][0], td["observation"][1])
+    # set_seed stays reproducible (TorchRL chains distinct seeds over the workers)
+    env.set_seed(7)
+    seeded = env.rollout(2, zero_chunk_policy)
+    env.close()
+    again = ParallelEnv(2, make)
+    again.set_seed(7)
+    torch.testing.assert_close(again.rollout(2, zero_chunk_policy), seeded, rtol=0, atol=0)
+    again.close()
+    assert seeded["episode_seed"][0, 0] != seeded["episode_seed"][1, 0]
+
+
+def test_seed_none_draws_a_logged_base_seed_and_explicit_seeds_reproduce(caplog):
+    with caplog.at_level(logging.DEBUG, logger="vlafail_rl.envs.maniskill"):
+        a = ManiSkillEnv("PickCube", chunk=CHUNK)
+    b = ManiSkillEnv("PickCube", chunk=CHUNK)
+    assert a.base_seed != b.base_seed
+    assert f"base seed {a.base_seed} from OS entropy" in caplog.text
+    first = a.reset()["episode_seed"]
+    b.set_seed(a.base_seed)  # the logged base seed reruns the same episodes
+    assert b.reset()["episode_seed"] == first
+    a.close()
+    b.close()
+    c = ManiSkillEnv("PickCube", chunk=CHUNK, seed=4)
+    assert c.base_seed == 4
+    c.close()

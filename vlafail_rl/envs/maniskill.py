@@ -61,7 +61,10 @@ class ManiSkillEnv(EnvBase):
         horizon: episode length in control steps; defaults to the task's; must be a multiple
             of R with chunks.
         seed: base seed; episode ``k`` of env ``i`` is reset with a seed derived from
-            ``(seed, i, k)``, so identical seeds give identical rollouts.
+            ``(seed, i, k)``, so identical seeds give identical rollouts. None (the default)
+            draws a fresh base seed from OS entropy (logged at DEBUG, and in
+            :attr:`base_seed`), so that the envs of a ``ParallelEnv`` or of collector workers
+            run different episodes; reproducible runs pass a seed or call ``set_seed``.
         device: output device; defaults to the simulator's.
         render_backend: SAPIEN render backend (``"none"`` suffices for state observations).
         observation_key, pixels_key, ee_pos_key, ee_quat_key, success_key, seed_key,
@@ -160,7 +163,7 @@ class ManiSkillEnv(EnvBase):
             **kwargs,
         ).unwrapped
         self._delta_scale = self._read_delta_scale()
-        self._seed_base = 0 if seed is None else int(seed)
+        self._seed_base = self._resolve_seed(seed)
         self._episode_count = torch.zeros(num_envs, dtype=torch.int64)
         self._elapsed = torch.zeros(num_envs, dtype=torch.int64)
         self._noise_gen = torch.Generator(device=sim_device)
@@ -251,8 +254,22 @@ class ManiSkillEnv(EnvBase):
         return mask.reshape(self.num_envs).nonzero().flatten().cpu()
 
     # ------------------------------------------------------------------------ seeding
+    @staticmethod
+    def _resolve_seed(seed: int | None) -> int:
+        """``seed``, or a fresh 32-bit base seed from OS entropy for None."""
+        if seed is not None:
+            return int(seed)
+        fresh = int(np.random.SeedSequence().generate_state(1)[0])
+        logger.debug("ManiSkillEnv: seed=None, base seed %d from OS entropy", fresh)
+        return fresh
+
+    @property
+    def base_seed(self) -> int:
+        """The base seed of the episode seeds (pass it as ``seed`` to rerun the episodes)."""
+        return self._seed_base
+
     def _set_seed(self, seed: int | None) -> None:
-        self._seed_base = 0 if seed is None else int(seed)
+        self._seed_base = self._resolve_seed(seed)
         self._episode_count.zero_()
 
     # ----------------------------------------------------------------------- reset/step
