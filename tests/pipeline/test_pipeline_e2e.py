@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -33,6 +34,9 @@ TINY = dict(
     train_eval_episodes=2,
     calibration_rollouts=10,
     calibration_sizes=(2, 5),
+    # a finite conformal threshold from 1 successful episode on (alpha 0.05 would need 19,
+    # which the pipeline refuses as too few)
+    alpha=0.5,
     test_episodes=4,
     suites=("id", "heavy"),
     samples=4,
@@ -128,6 +132,30 @@ def test_second_run_recomputes_nothing(first):
     after = _files(cfg.run_dir)
     changed = sorted(k for k in before if after.get(k) != before[k])
     assert changed == []
+
+
+def _strings(value):
+    if isinstance(value, dict):
+        for v in value.values():
+            yield from _strings(v)
+    elif isinstance(value, list):
+        for v in value:
+            yield from _strings(v)
+    elif isinstance(value, str):
+        yield value
+
+
+def test_copied_run_folder_recomputes_nothing_and_reads_only_the_copy(first, tmp_path):
+    cfg, _ = first
+    doc = json.loads((cfg.run_dir / "PushCube" / "train" / "stage.json").read_text())
+    assert doc["result"]["checkpoint"] == "train/checkpoint"  # stored relative
+    copy = tmp_path / "copied-run"
+    shutil.copytree(cfg.run_dir, copy)
+    again = run_pipeline(replace(cfg, run_dir=copy))
+    assert again["events"] and all(ev == "skipped" for _, ev in again["events"])
+    paths = [s for s in _strings([again["runs"], again["report"]]) if "/" in s]
+    assert paths and all(Path(s).is_relative_to(copy) for s in paths), paths
+    assert all(Path(s).exists() for s in paths)
 
 
 def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
