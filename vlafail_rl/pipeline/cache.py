@@ -28,20 +28,31 @@ Nothing is lost and nothing is read from the wrong place:
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import copy
 import hashlib
 import json
 import logging
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
 from vlafail_rl._io import atomic_write_text, check_output_dir, read_json
 
-__all__ = ["STAGE_FILE", "StageCache", "digest", "file_digest", "read_stage", "stage_result"]
+__all__ = [
+    "STAGE_FILE",
+    "StageCache",
+    "StageEvent",
+    "digest",
+    "file_digest",
+    "read_stage",
+    "stage_hook",
+    "stage_result",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -51,6 +62,49 @@ STAGE_VERSION = 2
 """Version 2 records the stage's files and its relative paths; version 1 had no field."""
 
 _Pointer = list[str | int]
+
+
+@dataclass(frozen=True)
+class StageEvent:
+    """What a stage hook is told when a stage finishes or is skipped."""
+
+    root: Path
+    """The cache root (the stage folder is ``root / name``)."""
+    name: str
+    event: str
+    """``"ran"`` or ``"skipped"``."""
+    seconds: float | None
+    """How long the stage's function ran: now, or (skipped) when it last ran; None if unknown."""
+    result: dict[str, Any]
+    """The stage's result, as :meth:`StageCache.run` returns it."""
+
+
+StageHook = Callable[[StageEvent], None]
+"""Called with a :class:`StageEvent` once a stage finished (its ``stage.json`` is written) or
+was skipped."""
+
+_HOOK: contextvars.ContextVar[StageHook | None] = contextvars.ContextVar(
+    "vlafail_stage_hook", default=None
+)
+
+
+@contextlib.contextmanager
+def stage_hook(hook: StageHook | None) -> Iterator[None]:
+    """Within the block, every :class:`StageCache` without a hook of its own calls ``hook``.
+
+    Example:
+        >>> import tempfile
+        >>> seen = []
+        >>> with stage_hook(lambda ev: seen.append((ev.name, ev.event))):
+        ...     _ = StageCache(Path(tempfile.mkdtemp())).run("a", {}, lambda d: {})
+        >>> seen
+        [('a', 'ran')]
+    """
+    token = _HOOK.set(hook)
+    try:
+        yield
+    finally:
+        _HOOK.reset(token)
 
 
 def digest(value: Any) -> str:
@@ -223,6 +277,17 @@ class StageCache:
 
     root: Path
     events: list[tuple[str, str]] = field(default_factory=list)
+    hook: StageHook | None = None
+    """Called when a stage finishes or is skipped (default: the one :func:`stage_hook` set)."""
+
+    def _notify(
+        self, name: str, event: str, seconds: float | None, result: dict[str, Any]
+    ) -> dict[str, Any]:
+        self.events.append((name, event))
+        hook = self.hook if self.hook is not None else _HOOK.get()
+        if hook is not None:
+            hook(StageEvent(Path(self.root), name, event, seconds, result))
+        return result
 
     def stage_dir(self, name: str) -> Path:
         return Path(self.root) / name
@@ -271,8 +336,10 @@ class StageCache:
         if doc is not None:
             if doc["key"] == key and doc["done"]:
                 logger.info("stage %s: inputs unchanged, skipped", name)
-                self.events.append((name, "skipped"))
-                return {**_resolve(doc, Path(self.root), marker), "key": key}
+                result = {**_resolve(doc, Path(self.root), marker), "key": key}
+                seconds = doc.get("seconds")
+                seconds = float(seconds) if isinstance(seconds, (int, float)) else None
+                return self._notify(name, "skipped", seconds, result)
             if doc["key"] == key:
                 logger.info("stage %s: interrupted earlier, rerunning in place", name)
                 # a record of an older vlafail has no list: keep all that is there
@@ -303,5 +370,5 @@ class StageCache:
         text = json.dumps(done_doc, indent=2, default=str)
         atomic_write_text(marker, text)
         logger.info("stage %s: done in %.1f s", name, seconds)
-        self.events.append((name, "ran"))
-        return _resolve(json.loads(text), Path(self.root), marker)
+        result = _resolve(json.loads(text), Path(self.root), marker)
+        return self._notify(name, "ran", seconds, result)
