@@ -213,7 +213,7 @@ def test_rgb_policies_are_refused_before_anything_is_written(tmp_path):
     cfg = FlowPolicyConfig(obs_dim=29, action_dim=4, width=32, depth=1, heads=2, image_size=64)
     policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(64, 29), torch.randn(64, 4)))
     save_policy(policy, tmp_path / "rgb")
-    with pytest.raises(ValueError, match="RGB policy"):
+    with pytest.raises(ValueError, match="image policy"):
         collect_rollouts(
             CollectConfig(ckpt=tmp_path / "rgb", stats=tmp_path / "none", out=tmp_path / "r")
         )

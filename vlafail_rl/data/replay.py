@@ -20,20 +20,44 @@ from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from vlafail_rl._io import OutputLock, atomic_write
 from vlafail_rl.data.rollouts import Episode, load_rollouts
 from vlafail_rl.detectors import ace_cell_size, ace_scores, stac_scores
-from vlafail_rl.policies import ChunkedFlowPolicy, load_policy
+from vlafail_rl.policies import (
+    ChunkedFlowPolicy,
+    ChunkedPolicy,
+    as_chunked_policy,
+    load_chunked_policy,
+    require,
+    sample_chunks,
+)
 
-__all__ = ["BASELINES", "replay_scores", "score_rollouts"]
+__all__ = ["BASELINES", "episode_batch", "replay_scores", "score_rollouts"]
 
 BASELINES = ("ace", "stac", "diff")
 
 
+def episode_batch(policy: ChunkedPolicy, episode: Episode) -> TensorDict:
+    """The policy's inputs at every stored step of an episode, ``[T, ...]``.
+
+    Raises:
+        ValueError: if the episode does not store an entry the policy reads.
+    """
+    missing = [k for k in policy.in_keys if k not in episode.steps]
+    if missing:
+        raise ValueError(
+            f"episode {episode.index} ({episode.path}) stores no {missing}, which the policy "
+            "reads: it cannot be replayed"
+        )
+    steps = {k: episode.steps[k] for k in policy.in_keys}
+    return TensorDict(steps, batch_size=[next(iter(steps.values())).shape[0]])
+
+
 def replay_scores(
-    policy: ChunkedFlowPolicy,
+    policy: ChunkedPolicy | ChunkedFlowPolicy,
     episode: Episode,
     detectors: tuple[str, ...],
     samples: int,
@@ -41,23 +65,26 @@ def replay_scores(
     seed: int,
 ) -> dict[str, torch.Tensor]:
     """Baseline scores ``[T, 1]`` of one episode, from its stored observations and chunks."""
-    obs = episode.steps["observation"]
+    policy = as_chunked_policy(policy)
+    batch = episode_batch(policy, episode)
     chunks = episode.steps["chunk"]
+    steps = batch.batch_size[0]
     gen = torch.Generator().manual_seed(seed)
     out: dict[str, torch.Tensor] = {}
     if {"ace", "stac"} & set(detectors):
-        sampled = policy.sample_chunks(obs, samples, generator=gen)  # [T, n, H, D]
+        sampled = sample_chunks(policy, batch, samples, gen)  # [T, n, H, D]
         if "ace" in detectors:
             if cell_size is None:
                 raise ValueError("ACE needs a cell size (calibration episodes)")
             out["ace"] = ace_scores(sampled, cell_size).unsqueeze(-1)
         if "stac" in detectors:
-            out["stac"] = stac_scores(sampled, executed=policy.config.executed).unsqueeze(-1)
+            out["stac"] = stac_scores(sampled, executed=policy.executed).unsqueeze(-1)
     if "diff" in detectors:
-        t = torch.rand(obs.shape[0], samples, generator=gen)
-        noise = torch.randn(obs.shape[0], samples, *chunks.shape[1:], generator=gen)
+        require(policy, "flow_loss", "the Diff baseline")
+        t = torch.rand(steps, samples, generator=gen)
+        noise = torch.randn(steps, samples, *policy.noise_shape, generator=gen)
         with torch.no_grad():
-            out["diff"] = policy.flow_loss(obs, chunks, t, noise).unsqueeze(-1)
+            out["diff"] = policy.flow_loss(batch, chunks, t, noise).unsqueeze(-1)
     return {k: v.float().contiguous() for k, v in out.items()}
 
 
@@ -86,7 +113,9 @@ def score_rollouts(
     unknown = sorted(set(detectors) - set(BASELINES))
     if unknown:
         raise ValueError(f"unknown baseline detectors {unknown}; valid: {', '.join(BASELINES)}")
-    policy, meta = load_policy(ckpt)
+    policy, meta = load_chunked_policy(ckpt)
+    if "diff" in detectors:
+        require(policy, "flow_loss", "the Diff baseline")
     episodes = load_rollouts(rollouts)
     for e in episodes:
         if e.meta.get("fingerprint") != meta["fingerprint"]:

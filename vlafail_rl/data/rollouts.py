@@ -256,18 +256,18 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
         OutputBusyError: if another process writes ``cfg.out``.
     """
     from vlafail_rl.envs import get_suite, get_task
-    from vlafail_rl.policies import load_policy
+    from vlafail_rl.policies import load_chunked_policy
 
     out = check_output_dir(cfg.out, "--out")
     spec = get_task(cfg.task)
     get_suite(cfg.task, cfg.suite)
-    policy, meta = load_policy(cfg.ckpt)
-    if policy.config.image_size:
+    policy, meta = load_chunked_policy(cfg.ckpt)
+    if "pixels" in policy.in_keys:
         raise ValueError(
-            f"{cfg.ckpt} is an RGB policy (image_size={policy.config.image_size}); scored "
+            f"{cfg.ckpt} is an image policy (it reads {list(policy.in_keys)}); scored "
             "collection supports state-observation policies only for now"
         )
-    c = policy.config
+    c = policy
     stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"])
     store_meta = collection_meta(cfg, spec.name, c, meta, stats)
     if thresholds is not None:
@@ -286,7 +286,7 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
 
 
 def collection_meta(
-    cfg: CollectConfig, task: str, policy_config: Any, ckpt_meta: dict[str, Any], stats: Any
+    cfg: CollectConfig, task: str, policy: Any, ckpt_meta: dict[str, Any], stats: Any
 ) -> dict[str, str]:
     """What every episode file of a collection records about how it was collected."""
     import vlafail_rl
@@ -298,10 +298,10 @@ def collection_meta(
         "checkpoint": str(cfg.ckpt),
         "fingerprint": ckpt_meta["fingerprint"],
         "noise": cfg.noise,
-        "horizon_queries": str(get_task(task).horizon // policy_config.executed),
+        "horizon_queries": str(get_task(task).horizon // policy.executed),
         "base_seed": str(cfg.seed),
         "llmd_stats": stats.digest(),
-        "acc": json.dumps(acc_settings(cfg, policy_config.chunk_length), sort_keys=True),
+        "acc": json.dumps(acc_settings(cfg, policy.chunk_length), sort_keys=True),
         "thresholds": "none",
         "vlafail_rl": vlafail_rl.__version__,
     }
@@ -332,11 +332,11 @@ def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> 
     from vlafail_rl.calibration import ThresholdSet
     from vlafail_rl.detectors import LLMDStatistics
 
-    c = policy.config
+    c = policy
     stats = LLMDStatistics.load(
         cfg.stats,
         expected_fingerprint=fingerprint,
-        expected_shape=(c.chunk_length, c.width),
+        expected_shape=(c.chunk_length, c.feature_dim),
         expected_noise_seed=c.noise_seed,
     )
     if cfg.thresholds is None:
@@ -362,10 +362,10 @@ def _collect(
 ) -> None:
     from torchrl.collectors import Collector, MultiSyncCollector
 
-    from vlafail_rl.policies import FlowPolicyActor
+    from vlafail_rl.policies import PolicyActor
 
     out = Path(cfg.out)
-    c = policy.config
+    c = policy
     queries = int(store_meta["horizon_queries"])
     w = min(cfg.workers, len(todo))
     per_worker = -(-len(todo) // w)
@@ -391,7 +391,7 @@ def _collect(
         functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])
         for a in assignment
     ]
-    actor = FlowPolicyActor(policy, noise=cfg.noise)
+    actor = PolicyActor(policy, noise=cfg.noise)
     total = w * per_worker * queries
     quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
     if cfg.backend == "ray":
@@ -431,7 +431,9 @@ def _collect(
                     _write_episode(out, index, traj, store_meta)
                     bar.update(1)
     finally:
-        collector.shutdown()
+        from vlafail_rl.data.collectors import close_collector
+
+        close_collector(collector)  # also its weight-sync schemes: see data/collectors.py
         bar.close()
 
 

@@ -129,16 +129,24 @@ def _llmd_stage(
 ) -> dict[str, Any]:
     """One cached fit per ``a0*`` seed (``llmd-seed<k>``) and the global ablation."""
     from vlafail_rl.data.demos import load_dataset
-    from vlafail_rl.policies import load_policy
+    from vlafail_rl.policies import load_chunked_policy
     from vlafail_rl.training import fit_llmd
 
     def fit(offset: int, token_wise: bool):
         def make(d: Path) -> dict[str, Any]:
-            policy, meta = load_policy(trained["checkpoint"])
+            policy, meta = load_chunked_policy(trained["checkpoint"])
             data, _ = load_dataset(demos["path"])
             obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
-            p = policy.with_noise_seed(policy.config.noise_seed + offset) if offset else policy
-            stats = fit_llmd(p, obs, meta["fingerprint"], cfg.lam, token_wise, progress=True)
+            seed = None if policy.noise_seed is None else policy.noise_seed + offset
+            stats = fit_llmd(
+                policy,
+                obs,
+                meta["fingerprint"],
+                cfg.lam,
+                token_wise,
+                progress=True,
+                noise_seed=seed,
+            )
             path = stats.save(d / "llmd_stats.safetensors")
             return {"path": str(path), "num_samples": int(obs.shape[0])}
 
@@ -299,10 +307,10 @@ def _scores_stage(
     tests: list[dict[str, Any]],
     cache: StageCache,
 ) -> dict[str, Any]:
-    from vlafail_rl.data.replay import replay_scores
+    from vlafail_rl.data.replay import episode_batch, replay_scores
     from vlafail_rl.data.rollouts import load_rollouts
     from vlafail_rl.detectors import LLMDStatistics, ace_cell_size
-    from vlafail_rl.policies import load_policy
+    from vlafail_rl.policies import load_chunked_policy, noise_from_seed
 
     inputs = {
         "seed": seed,
@@ -320,9 +328,9 @@ def _scores_stage(
     }
 
     def make(d: Path) -> dict[str, Any]:
-        policy, _ = load_policy(trained["checkpoint"])
-        base_noise = policy.config.noise_seed
-        llmd_policy = policy.with_noise_seed(base_noise + seed) if seed else policy
+        policy, _ = load_chunked_policy(trained["checkpoint"])
+        # seed k scores LLMD under the a0* drawn from noise_seed + k (seed 0: the policy's own)
+        noise = noise_from_seed(policy, policy.noise_seed + seed) if seed else None
         stats = LLMDStatistics.load(llmd[f"seed{seed}"]["path"])
         global_stats = (
             LLMDStatistics.load(llmd["global"]["path"]) if inputs["global"] is not None else None
@@ -339,18 +347,18 @@ def _scores_stage(
             cell = ace_cell_size(chunks, cfg.ace_alpha)
         tensors: dict[str, torch.Tensor] = {}
         meta: list[dict[str, Any]] = []
-        r = policy.config.executed
+        r = policy.executed
         for k, (split, e) in enumerate(tqdm(splits, desc=f"scores seed {seed}", unit="ep")):
-            obs = e.steps["observation"]
+            batch = episode_batch(policy, e)
             s: dict[str, torch.Tensor] = {"acc": e.steps["acc"].reshape(-1)}
             if seed == 0:
                 s["llmd"] = e.steps["llmd"].reshape(-1)
             else:
                 with torch.no_grad():
-                    s["llmd"] = stats.score(llmd_policy.last_layer_features(obs.float()))
+                    s["llmd"] = stats.score(policy.llmd_features(batch, noise))
             if global_stats is not None:
                 with torch.no_grad():
-                    s["llmd_global"] = global_stats.score(policy.last_layer_features(obs.float()))
+                    s["llmd_global"] = global_stats.score(policy.llmd_features(batch))
                 s.update(_acc_variants(cfg, e.steps["chunk_ee_pos"], r))
             if cfg.baselines:
                 rs = replay_scores(

@@ -1,8 +1,13 @@
 """Chunked flow-matching policies with the interface the detectors need.
 
-- :class:`ChunkedFlowPolicy`: transformer action expert over H noisy action tokens; LeRobot-style
-  ``reset`` / ``forward`` / ``predict_action_chunk`` / ``select_action``, plus
-  ``last_layer_features`` (LLMD), ``sample_chunks`` and ``flow_loss`` (the baselines).
+- :class:`ChunkedPolicy` (:mod:`vlafail_rl.policies.interface`): the protocol everything
+  outside this package depends on; :func:`load_chunked_policy` loads any registered
+  checkpoint format as one, :func:`register_policy_format` adds a format.
+- :class:`ChunkedFlowPolicy`: the project's transformer action expert over H noisy action
+  tokens; LeRobot-style ``reset`` / ``forward`` / ``predict_action_chunk`` / ``select_action``,
+  plus ``last_layer_features`` (LLMD), ``sample_chunks`` and ``flow_loss`` (the baselines);
+  :class:`FlowChunkedPolicy` is its protocol view.
+- :class:`PolicyActor` (also ``FlowPolicyActor``): any chunked policy as a TorchRL actor.
 - :class:`Normalizer`: statistics kept outside the model.
 - :func:`save_policy` / :func:`load_policy`: safetensors checkpoints with a fingerprint.
 """
@@ -11,16 +16,46 @@ from __future__ import annotations
 
 from vlafail_rl.policies.checkpoint import checkpoint_fingerprint, load_policy, save_policy
 from vlafail_rl.policies.flow import ChunkedFlowPolicy, FlowPolicyConfig, NoiseMode
-from vlafail_rl.policies.module import FlowPolicyActor
+from vlafail_rl.policies.interface import (
+    ChunkedPolicy,
+    MissingCapabilityError,
+    has_capability,
+    load_chunked_policy,
+    noise_from_seed,
+    policy_batch,
+    register_policy_format,
+    require,
+    sample_chunks,
+)
+from vlafail_rl.policies.module import (
+    FlowChunkedPolicy,
+    FlowPolicyActor,
+    PolicyActor,
+    as_chunked_policy,
+    resize_pixels,
+)
 from vlafail_rl.policies.normalizer import Normalizer
 
 __all__ = [
     "ChunkedFlowPolicy",
+    "ChunkedPolicy",
+    "FlowChunkedPolicy",
     "FlowPolicyActor",
     "FlowPolicyConfig",
+    "MissingCapabilityError",
     "NoiseMode",
     "Normalizer",
+    "PolicyActor",
+    "as_chunked_policy",
     "checkpoint_fingerprint",
+    "has_capability",
+    "load_chunked_policy",
     "load_policy",
+    "noise_from_seed",
+    "policy_batch",
+    "register_policy_format",
+    "require",
+    "resize_pixels",
+    "sample_chunks",
     "save_policy",
 ]

@@ -285,12 +285,15 @@ class ChunkedFlowPolicy(nn.Module):
         pixels: torch.Tensor | None = None,
         return_features: bool = False,
         generator: torch.Generator | None = None,
+        initial_noise: torch.Tensor | None = None,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Samples a chunk ``[B, H, D]`` (raw units) with K Euler steps.
 
         With ``return_features`` also returns the LLMD features ``[B, H, F]`` (t = 0, ``a0*``):
         free in ``fixed`` mode (the first step computes them), one extra batched half-pass in
-        ``parallel`` mode, and a separate pass in ``random`` mode.
+        ``parallel`` mode, and a separate pass in ``random`` mode. ``initial_noise``
+        ``[B, H, D]`` (normalised units) replaces the random start of the ``random`` and
+        ``parallel`` modes.
         """
         if noise not in _NOISE_MODES:
             raise ValueError(f"noise must be one of {_NOISE_MODES}, got {noise!r}")
@@ -301,6 +304,13 @@ class ChunkedFlowPolicy(nn.Module):
         fixed = self.fixed_noise.expand(b, -1, -1)
         if noise == "fixed":
             a = fixed.clone()
+        elif initial_noise is not None:
+            if tuple(initial_noise.shape) != (b, c.chunk_length, c.action_dim):
+                raise ValueError(
+                    f"initial_noise must have shape {(b, c.chunk_length, c.action_dim)}, got "
+                    f"{tuple(initial_noise.shape)}"
+                )
+            a = initial_noise.to(obs.device, torch.float32).clone()
         else:
             a = torch.randn(b, c.chunk_length, c.action_dim, generator=generator, device=obs.device)
         dt = 1.0 / c.flow_steps
@@ -335,13 +345,20 @@ class ChunkedFlowPolicy(nn.Module):
     # ------------------------------------------------------------------ detector API
     @torch.no_grad()
     def last_layer_features(
-        self, obs: torch.Tensor, pixels: torch.Tensor | None = None
+        self,
+        obs: torch.Tensor,
+        pixels: torch.Tensor | None = None,
+        noise: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """LLMD features ``f*(o) = f(o, t=0, a0*)``: ``[B, O]`` -> ``[B, H, F]``."""
+        """LLMD features ``f*(o) = f(o, t=0, a0*)``: ``[B, O]`` -> ``[B, H, F]``.
+
+        ``noise`` (``[H, D]`` or ``[B, H, D]``) replaces ``a0*``, e.g. another seed's.
+        """
         self._check_obs(obs)
         b = obs.shape[0]
         t = torch.zeros(b, device=obs.device)
-        return self._features(self._context(obs, pixels), self.fixed_noise.expand(b, -1, -1), t)
+        a0 = self.fixed_noise if noise is None else noise.to(self.fixed_noise)
+        return self._features(self._context(obs, pixels), a0.expand(b, -1, -1), t)
 
     def with_noise_seed(self, noise_seed: int) -> ChunkedFlowPolicy:
         """A copy of this policy whose fixed prior noise ``a0*`` is drawn from ``noise_seed``.

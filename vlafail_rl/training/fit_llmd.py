@@ -7,13 +7,19 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from vlafail_rl._io import check_output_file
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.detectors import LLMDStatistics
-from vlafail_rl.policies import ChunkedFlowPolicy, load_policy
-from vlafail_rl.policies.module import resize_pixels
+from vlafail_rl.policies import (
+    ChunkedFlowPolicy,
+    ChunkedPolicy,
+    as_chunked_policy,
+    load_chunked_policy,
+    noise_from_seed,
+)
 
 __all__ = ["fit_llmd", "fit_llmd_from_files"]
 
@@ -21,22 +27,22 @@ logger = logging.getLogger(__name__)
 
 
 def _feature_batches(
-    policy: ChunkedFlowPolicy,
-    obs: torch.Tensor,
-    pixels: torch.Tensor | None,
+    policy: ChunkedPolicy,
+    inputs: dict[str, torch.Tensor],
+    noise: torch.Tensor | None,
     batch_size: int,
     progress: bool,
 ) -> Iterator[torch.Tensor]:
-    n = obs.shape[0]
-    size = policy.config.image_size
+    n = next(iter(inputs.values())).shape[0]
     for start in tqdm(range(0, n, batch_size), desc="fit LLMD", unit="batch", disable=not progress):
-        stop = start + batch_size
-        pix = None if pixels is None or not size else resize_pixels(pixels[start:stop], size)
-        yield policy.last_layer_features(obs[start:stop].float(), pix)
+        stop = min(start + batch_size, n)
+        batch = TensorDict({k: v[start:stop] for k, v in inputs.items()}, batch_size=[stop - start])
+        with torch.no_grad():
+            yield policy.llmd_features(batch, noise)
 
 
 def fit_llmd(
-    policy: ChunkedFlowPolicy,
+    policy: ChunkedPolicy | ChunkedFlowPolicy,
     obs: torch.Tensor,
     fingerprint: str,
     lam: float = 1e-6,
@@ -44,33 +50,45 @@ def fit_llmd(
     batch_size: int = 512,
     progress: bool = False,
     pixels: torch.Tensor | None = None,
+    noise_seed: int | None = None,
 ) -> LLMDStatistics:
     """Streams ``f*(o)`` of every observation ``[M, O]`` into LLMD statistics.
 
-    An RGB policy (``config.image_size > 0``) also needs the camera images ``[M, S, S, 3]``
-    uint8 of those observations (resized to its ``image_size`` batch by batch).
+    Any :class:`~vlafail_rl.policies.ChunkedPolicy` works; an image policy (one that reads
+    ``"pixels"``) also needs the camera images ``[M, S, S, 3]`` uint8 of those observations.
+    ``noise_seed`` fits under the prior noise drawn from that seed
+    (:func:`~vlafail_rl.policies.noise_from_seed`) instead of the policy's own ``a0*``; the
+    statistics record which.
 
     Raises:
-        ValueError: if an RGB policy gets no pixels, or pixels do not match ``obs``.
+        ValueError: if an image policy gets no pixels, or pixels do not match ``obs``.
     """
-    if policy.config.image_size:
+    policy = as_chunked_policy(policy)
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    inputs = {"observation": obs.float()}
+    if "pixels" in policy.in_keys:
         if pixels is None:
             raise ValueError(
-                f"this policy has an image encoder (image_size={policy.config.image_size}): "
-                "pass the pixels of the observations (an RGB demo dataset)"
+                "this policy reads camera images: pass the pixels of the observations (an RGB "
+                "demo dataset)"
             )
         if pixels.shape[0] != obs.shape[0]:
             raise ValueError(
                 f"pixels hold {pixels.shape[0]} images for {obs.shape[0]} observations"
             )
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    policy.eval()
+        inputs["pixels"] = pixels
+    noise = None
+    if noise_seed is not None and noise_seed != policy.noise_seed:
+        noise = noise_from_seed(policy, noise_seed)
+    recorded = policy.noise_seed if noise_seed is None else noise_seed
+    if hasattr(policy, "eval"):
+        policy.eval()
     return LLMDStatistics.fit(
-        _feature_batches(policy, obs, pixels, batch_size, progress),
+        _feature_batches(policy, inputs, noise, batch_size, progress),
         lam=lam,
         token_wise=token_wise,
-        noise_seed=policy.config.noise_seed,
+        noise_seed=recorded,
         checkpoint_fingerprint=fingerprint,
     )
 
@@ -92,15 +110,15 @@ def fit_llmd_from_files(
     path = check_output_file(Path(out) if out is not None else Path(ckpt) / name, "--out")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    policy, meta = load_policy(ckpt)
+    policy, meta = load_chunked_policy(ckpt)
     dataset, doc = load_dataset(data)
     obs = torch.as_tensor(dataset["obs"]).reshape(-1, dataset["obs"].shape[-1])
     pixels = None
-    if policy.config.image_size:
+    if "pixels" in policy.in_keys:
         if "pixels" not in dataset.keys():
             raise ValueError(
-                f"{ckpt} is an RGB policy (image_size={policy.config.image_size}) but {data} "
-                f"holds {doc.get('obs_mode', 'state')!r} demos without pixels"
+                f"{ckpt} is an image policy but {data} holds "
+                f"{doc.get('obs_mode', 'state')!r} demos without pixels"
             )
         pix = torch.as_tensor(dataset["pixels"])
         pixels = pix.reshape(-1, *pix.shape[2:])

@@ -1,10 +1,11 @@
 """The sampling baselines (ACE, STAC, Diff) as online TorchRL transforms.
 
-Each re-queries the policy at every step: ACE and STAC draw ``samples`` chunks with
-:meth:`~vlafail_rl.policies.ChunkedFlowPolicy.sample_chunks`, Diff evaluates
-:meth:`~vlafail_rl.policies.ChunkedFlowPolicy.flow_loss` at ``samples`` random (flow time,
-noise) pairs against the chunk the env executed. The scores are those of the pure functions
-in :mod:`vlafail_rl.detectors.baselines` (see there for the definitions)::
+Each re-queries the policy (any :class:`~vlafail_rl.policies.ChunkedPolicy`) at every step:
+ACE and STAC draw ``samples`` chunks with :func:`~vlafail_rl.policies.sample_chunks`, Diff
+evaluates the policy's optional ``flow_loss`` at ``samples`` random (flow time, noise) pairs
+against the chunk the env executed (a policy without ``flow_loss`` gets a clear error). The
+scores are those of the pure functions in :mod:`vlafail_rl.detectors.baselines` (see there
+for the definitions)::
 
     env = TransformedEnv(
         ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8)),   # or SerialEnv / ParallelEnv(...)
@@ -39,7 +40,14 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from vlafail_rl.detectors import ACCConfig, ace_scores, mmd_rbf_median, sample_diff_inputs
-from vlafail_rl.policies import ChunkedFlowPolicy
+from vlafail_rl.policies import (
+    ChunkedFlowPolicy,
+    ChunkedPolicy,
+    as_chunked_policy,
+    policy_batch,
+    require,
+    sample_chunks,
+)
 from vlafail_rl.transforms.scores import _reset_mask
 
 __all__ = ["ACEScore", "DiffScore", "STACScore", "baseline_generator_seed"]
@@ -66,7 +74,7 @@ class _SampledBaseline(Transform):
 
     def __init__(
         self,
-        policy: ChunkedFlowPolicy,
+        policy: ChunkedPolicy | ChunkedFlowPolicy,
         samples: int,
         seed: int,
         observation_key: str,
@@ -77,8 +85,8 @@ class _SampledBaseline(Transform):
     ) -> None:
         if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
             raise ValueError(f"samples must be a positive int, got {samples!r}")
-        in_keys = [observation_key] + ([pixels_key] if policy.config.image_size else [])
-        super().__init__(in_keys=in_keys, out_keys=[score_key])
+        policy = as_chunked_policy(policy, observation_key, pixels_key)
+        super().__init__(in_keys=list(policy.in_keys), out_keys=[score_key])
         self.policy = policy
         self.samples = samples
         self.seed = int(seed)
@@ -129,20 +137,14 @@ class _SampledBaseline(Transform):
         tensordict_reset.set(self.score_key, torch.zeros(*batch, 1, device=tensordict_reset.device))
         return tensordict_reset
 
-    def _inputs(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None, int]:
-        obs = tensordict.get(self.observation_key, None)
-        if obs is None:
-            raise ValueError(
-                f"{type(self).__name__} needs the observation {self.observation_key!r} in the "
-                "step's input"
-            )
-        flat = obs.reshape(-1, obs.shape[-1]).float()
-        pixels = None
-        if self.policy.config.image_size:
-            pix = tensordict.get(self.pixels_key)
-            pixels = pix.reshape(-1, *pix.shape[-3:])
-        self._ensure_state(flat.shape[0])
-        return flat, pixels, flat.shape[0]
+    def _inputs(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The policy's inputs of every env, ``[n, ...]``."""
+        try:
+            batch = policy_batch(self.policy, tensordict)
+        except KeyError as err:
+            raise ValueError(f"{type(self).__name__}: {err.args[0]} in the step's input") from None
+        self._ensure_state(batch.batch_size[0])
+        return batch
 
     def _write(self, next_tensordict: TensorDictBase, score: torch.Tensor) -> TensorDictBase:
         batch = next_tensordict.batch_size
@@ -151,16 +153,12 @@ class _SampledBaseline(Transform):
         )
         return next_tensordict
 
-    def _sample(self, obs: torch.Tensor, pixels: torch.Tensor | None) -> torch.Tensor:
+    def _sample(self, batch: TensorDictBase) -> torch.Tensor:
         """``samples`` chunks per env, each env from its own generator: ``[n, N, H, D]``."""
-        out = []
-        for i in range(obs.shape[0]):
-            pix = None if pixels is None else pixels[i : i + 1]
-            out.append(
-                self.policy.sample_chunks(
-                    obs[i : i + 1], self.samples, pixels=pix, generator=self._generators[i]
-                )
-            )
+        out = [
+            sample_chunks(self.policy, batch[i : i + 1], self.samples, self._generators[i])
+            for i in range(batch.batch_size[0])
+        ]
         return torch.cat(out)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
@@ -182,7 +180,8 @@ class ACEScore(_SampledBaseline):
             successful calibration actions).
         samples: sampled chunks per step (the paper: 32).
         seed: base seed of the per-env generators.
-        observation_key, pixels_key: the policy's inputs in the step's data.
+        observation_key, pixels_key: where a :class:`~vlafail_rl.policies.ChunkedFlowPolicy`
+            reads its inputs (any other ``ChunkedPolicy`` reads its own ``in_keys``).
         seed_key: the episode seed the env writes at reset.
         score_key: output (``[*, 1]`` float in ``next``; 0 at reset).
 
@@ -198,7 +197,7 @@ class ACEScore(_SampledBaseline):
 
     def __init__(
         self,
-        policy: ChunkedFlowPolicy,
+        policy: ChunkedPolicy | ChunkedFlowPolicy,
         cell_size: torch.Tensor,
         samples: int = 32,
         seed: int = 0,
@@ -211,16 +210,16 @@ class ACEScore(_SampledBaseline):
             policy, samples, seed, observation_key, pixels_key, "action", seed_key, score_key
         )
         cell = torch.as_tensor(cell_size, dtype=torch.float32).reshape(-1)
-        if cell.shape != (policy.config.action_dim,) or not bool((cell > 0).all()):
+        d = self.policy.action_dim
+        if cell.shape != (d,) or not bool((cell > 0).all()):
             raise ValueError(
-                f"cell_size must be [D] = [{policy.config.action_dim}] positive values, got "
+                f"cell_size must be [D] = [{d}] positive values, got "
                 f"{tuple(torch.as_tensor(cell_size).shape)}"
             )
         self.register_buffer("cell_size", cell)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        obs, pixels, _ = self._inputs(tensordict)
-        sampled = self._sample(obs, pixels)
+        sampled = self._sample(self._inputs(tensordict))
         return self._write(next_tensordict, ace_scores(sampled, self.cell_size))
 
 
@@ -254,7 +253,7 @@ class STACScore(_SampledBaseline):
 
     def __init__(
         self,
-        policy: ChunkedFlowPolicy,
+        policy: ChunkedPolicy | ChunkedFlowPolicy,
         samples: int = 32,
         overlap: int | None = None,
         cumulative: bool = False,
@@ -267,9 +266,9 @@ class STACScore(_SampledBaseline):
         super().__init__(
             policy, samples, seed, observation_key, pixels_key, "action", seed_key, score_key
         )
-        c = policy.config
-        self.executed = c.executed
-        self.overlap = ACCConfig(c.executed, overlap).resolve_overlap(c.chunk_length)
+        p = self.policy
+        self.executed = p.executed
+        self.overlap = ACCConfig(p.executed, overlap).resolve_overlap(p.chunk_length)
         self.cumulative = cumulative
         self._prev: torch.Tensor | None = None
         self._has_prev = torch.zeros(0, dtype=torch.bool)
@@ -287,8 +286,7 @@ class STACScore(_SampledBaseline):
             self._prev[mask] = 0.0
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        obs, pixels, _ = self._inputs(tensordict)
-        cur = self._sample(obs, pixels)  # [n, N, H, D]
+        cur = self._sample(self._inputs(tensordict))  # [n, N, H, D]
         r, o = self.executed, self.overlap
         raw = torch.zeros(cur.shape[0], dtype=cur.dtype)
         if self._prev is not None and bool(self._has_prev.any()):
@@ -327,7 +325,7 @@ class DiffScore(_SampledBaseline):
 
     def __init__(
         self,
-        policy: ChunkedFlowPolicy,
+        policy: ChunkedPolicy | ChunkedFlowPolicy,
         samples: int = 32,
         seed: int = 0,
         observation_key: str = "observation",
@@ -339,21 +337,23 @@ class DiffScore(_SampledBaseline):
         super().__init__(
             policy, samples, seed, observation_key, pixels_key, action_key, seed_key, score_key
         )
+        require(self.policy, "flow_loss", "DiffScore")
         self.in_keys = [*self.in_keys, action_key]
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        obs, pixels, n = self._inputs(tensordict)
+        batch = self._inputs(tensordict)
+        n = batch.batch_size[0]
         chunk = tensordict.get(self.action_key, None)
         if chunk is None:
             raise ValueError(f"DiffScore needs the executed chunk {self.action_key!r}")
-        c = self.policy.config
-        chunk = chunk.reshape(n, c.chunk_length, c.action_dim).float()
+        p = self.policy
+        chunk = chunk.reshape(n, p.chunk_length, p.action_dim).float()
+        h, d_noise = p.noise_shape
         scores = []
         with torch.no_grad():
             for i in range(n):
                 t, eps = sample_diff_inputs(
-                    1, self.samples, c.chunk_length, c.action_dim, generator=self._generators[i]
+                    1, self.samples, h, d_noise, generator=self._generators[i]
                 )
-                pix = None if pixels is None else pixels[i : i + 1]
-                scores.append(self.policy.flow_loss(obs[i : i + 1], chunk[i : i + 1], t, eps, pix))
+                scores.append(p.flow_loss(batch[i : i + 1], chunk[i : i + 1], t, eps))
         return self._write(next_tensordict, torch.cat(scores))
