@@ -68,7 +68,7 @@ def test_evaluate_scores_uses_what_calibration_there_is():
     test["acc"] = [rng.normal(size=e.size) for e in test["llmd"]]
     out = evaluate_scores(calibration, test, np.array([1, 0, 1, 0, 1, 0], bool), 0.5, (20,))
     assert out["num_calibration"] == {"20": 4}
-    with pytest.raises(ValueError, match="lack LLMD or ACC"):
+    with pytest.raises(ValueError, match=r"lack FAIL's members \['acc'\]"):
         evaluate_scores(calibration, {"llmd": test["llmd"]}, np.ones(6, bool), 0.5, (2,))
 
 

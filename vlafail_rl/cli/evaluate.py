@@ -21,7 +21,7 @@ from pathlib import Path
 
 from vlafail_rl._io import atomic_write_text, check_output_file
 from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.detectors import rank_fusion
+from vlafail_rl.detectors import fail_members, rank_fusion
 from vlafail_rl.metrics.summary import evaluate_detectors, format_table
 
 
@@ -59,10 +59,11 @@ class Evaluate:
                         f"got {value!r} (null marks a calibration with too few successes for "
                         "alpha: recalibrate with more)"
                     )
-        fused = (
-            rank_fusion(scores["llmd"], scores["acc"]) if {"llmd", "acc"} <= scores.keys() else None
-        )
-        return evaluate_detectors(scores, doc["failed"], thresholds, fused)
+        members = fail_members()
+        fused = None
+        if set(members) <= scores.keys():
+            fused = rank_fusion(*(scores[m] for m in members))
+        return evaluate_detectors(scores, doc["failed"], thresholds, fused, members)
 
 
 def main(cmd: Evaluate) -> None:

@@ -16,6 +16,7 @@ Scores are written back into each episode file (atomic rewrite; the other tensor
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -25,7 +26,7 @@ from tqdm.auto import tqdm
 
 from vlafail_rl._io import OutputLock, atomic_write
 from vlafail_rl.data.rollouts import Episode, load_rollouts
-from vlafail_rl.detectors import ace_cell_size, ace_scores, stac_scores
+from vlafail_rl.detectors import ace_cell_size
 from vlafail_rl.policies import (
     ChunkedFlowPolicy,
     ChunkedPolicy,
@@ -35,9 +36,10 @@ from vlafail_rl.policies import (
     sample_chunks,
 )
 
-__all__ = ["BASELINES", "episode_batch", "replay_scores", "score_rollouts"]
+__all__ = ["BASELINES", "ReplayContext", "episode_batch", "replay_scores", "score_rollouts"]
 
 BASELINES = ("ace", "stac", "diff")
+"""The paper's baselines (the built-in replay detectors)."""
 
 
 def episode_batch(policy: ChunkedPolicy, episode: Episode) -> TensorDict:
@@ -56,6 +58,33 @@ def episode_batch(policy: ChunkedPolicy, episode: Episode) -> TensorDict:
     return TensorDict(steps, batch_size=[next(iter(steps.values())).shape[0]])
 
 
+@dataclass
+class ReplayContext:
+    """What a replay detector's function reads (see :mod:`vlafail_rl.detectors.registry`).
+
+    Attributes:
+        policy: the policy that collected the episode.
+        batch: its inputs at every stored step ``[T, ...]``; chunks: the executed chunks
+            ``[T, H, D]``; samples: policy samples per step; cell_size: ACE's grid cell size;
+        generator: one generator per episode, consumed in registry order (shared samples
+            first), so replayed scores do not depend on which other detectors run.
+    """
+
+    policy: ChunkedPolicy
+    batch: TensorDict
+    chunks: torch.Tensor
+    samples: int
+    cell_size: torch.Tensor | None
+    generator: torch.Generator
+    _sampled: torch.Tensor | None = None
+
+    def sampled(self) -> torch.Tensor:
+        """``samples`` sampled chunks per step ``[T, n, H, D]``, drawn once and shared."""
+        if self._sampled is None:
+            self._sampled = sample_chunks(self.policy, self.batch, self.samples, self.generator)
+        return self._sampled
+
+
 def replay_scores(
     policy: ChunkedPolicy | ChunkedFlowPolicy,
     episode: Episode,
@@ -64,34 +93,41 @@ def replay_scores(
     cell_size: torch.Tensor | None,
     seed: int,
 ) -> dict[str, torch.Tensor]:
-    """Baseline scores ``[T, 1]`` of one episode, from its stored observations and chunks."""
+    """Replay-detector scores ``[T, 1]`` of one episode, from its stored inputs and chunks.
+
+    Raises:
+        ValueError: for a detector that is not a registered replay detector, or one whose
+            needed policy capability is missing.
+    """
+    from vlafail_rl.detectors import detectors as registered
+    from vlafail_rl.detectors import get_detector
+
     policy = as_chunked_policy(policy)
-    batch = episode_batch(policy, episode)
-    chunks = episode.steps["chunk"]
-    steps = batch.batch_size[0]
-    gen = torch.Generator().manual_seed(seed)
-    out: dict[str, torch.Tensor] = {}
-    if {"ace", "stac"} & set(detectors):
-        sampled = sample_chunks(policy, batch, samples, gen)  # [T, n, H, D]
-        if "ace" in detectors:
-            if cell_size is None:
-                raise ValueError("ACE needs a cell size (calibration episodes)")
-            out["ace"] = ace_scores(sampled, cell_size).unsqueeze(-1)
-        if "stac" in detectors:
-            out["stac"] = stac_scores(sampled, executed=policy.executed).unsqueeze(-1)
-    if "diff" in detectors:
-        require(policy, "flow_loss", "the Diff baseline")
-        t = torch.rand(steps, samples, generator=gen)
-        noise = torch.randn(steps, samples, *policy.noise_shape, generator=gen)
-        with torch.no_grad():
-            out["diff"] = policy.flow_loss(batch, chunks, t, noise).unsqueeze(-1)
+    for name in detectors:
+        if get_detector(name).kind != "replay":
+            raise ValueError(f"{name!r} is not a replay detector")
+    chosen = [d for d in registered("replay") if d.name in detectors]
+    for d in chosen:
+        for capability in d.needs:
+            require(policy, capability, f"the {d.title} detector")
+    ctx = ReplayContext(
+        policy,
+        episode_batch(policy, episode),
+        episode.steps["chunk"],
+        samples,
+        cell_size,
+        torch.Generator().manual_seed(seed),
+    )
+    if any(d.uses_samples for d in chosen):
+        ctx.sampled()  # the shared samples are drawn first, whatever runs after them
+    out = {d.name: d.replay(ctx).reshape(-1, 1) for d in chosen}
     return {k: v.float().contiguous() for k, v in out.items()}
 
 
 def score_rollouts(
     rollouts: str | Path,
     ckpt: str | Path,
-    detectors: tuple[str, ...] = BASELINES,
+    detectors: tuple[str, ...] | None = None,
     samples: int = 32,
     ace_alpha: float = 0.1,
     calibration: str | Path | None = None,
@@ -108,14 +144,16 @@ def score_rollouts(
         ValueError: for an unknown detector, a checkpoint other than the one that collected
             the rollouts, or calibration rollouts without a successful episode.
     """
+    from vlafail_rl.detectors import detector_names
+
     if samples < 2:
         raise ValueError(f"samples must be >= 2 (the baselines compare samples), got {samples}")
-    unknown = sorted(set(detectors) - set(BASELINES))
+    valid = detector_names("replay")
+    detectors = tuple(valid if detectors is None else detectors)
+    unknown = sorted(set(detectors) - set(valid))
     if unknown:
-        raise ValueError(f"unknown baseline detectors {unknown}; valid: {', '.join(BASELINES)}")
+        raise ValueError(f"unknown replay detectors {unknown}; valid: {', '.join(valid)}")
     policy, meta = load_chunked_policy(ckpt)
-    if "diff" in detectors:
-        require(policy, "flow_loss", "the Diff baseline")
     episodes = load_rollouts(rollouts)
     for e in episodes:
         if e.meta.get("fingerprint") != meta["fingerprint"]:
@@ -134,7 +172,7 @@ def score_rollouts(
         )
     with OutputLock(rollouts, "vlafail score"):
         for e in tqdm(episodes, desc="replay baselines", unit="ep", disable=not progress):
-            scores = replay_scores(policy, e, tuple(detectors), samples, cell, seed + e.index)
+            scores = replay_scores(policy, e, detectors, samples, cell, seed + e.index)
             tensors = {**e.steps, **scores}
             meta = {**e.meta, "baseline_samples": str(samples)}
             # back into the very file it was read from (its index is its file name)

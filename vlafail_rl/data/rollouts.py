@@ -52,16 +52,23 @@ logger = logging.getLogger(__name__)
 BACKENDS = ("process", "ray")
 RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
 
-STEP_KEYS = {
+_STEP_KEYS = {
     "observation": "observation",
     "action": "chunk",
     ("next", "chunk_ee_pos"): "chunk_ee_pos",
     "ee_pos": "ee_pos",
-    ("next", "llmd_score"): "llmd",
-    ("next", "acc_score"): "acc",
     ("next", "acc_raw"): "acc_raw",
     ("next", "fail_alarm"): "fail_alarm",
 }
+"""What every episode file stores besides the live detectors' scores (see :func:`step_keys`)."""
+
+
+def step_keys() -> dict[Any, str]:
+    """Collected key -> stored name: the fixed entries plus each registered live detector's
+    score (stored under the detector's name)."""
+    from vlafail_rl.detectors import detectors
+
+    return {**_STEP_KEYS, **{("next", d.live_key): d.name for d in detectors("live")}}
 
 
 def episode_seed(base_seed: int, index: int) -> int:
@@ -142,9 +149,9 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     from torchrl.envs import Compose, TransformedEnv
 
     from vlafail_rl.calibration import ThresholdSet
-    from vlafail_rl.detectors import LLMDStatistics
+    from vlafail_rl.detectors import LiveContext, LLMDStatistics
     from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
-    from vlafail_rl.transforms import ACCScore, FailureMonitor, LLMDScore
+    from vlafail_rl.transforms import FailureMonitor
 
     c = cfg_dict
     env = ManiSkillEnv(
@@ -154,10 +161,13 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     # so workers (Ray nodes included) need no shared file system and read no file.
     stats: LLMDStatistics = c["stats"]
     stats.check_compatible(fingerprint=c["fingerprint"])
-    transforms = [LLMDScore(stats), ACCScore(executed=c["R"], v_min=c["v_min"], alpha=c["ema"])]
+    ctx = LiveContext(c["R"], c["H"], stats, {"v_min": c["v_min"], "ema": c["ema"]})
+    # The live detectors travel with the config (a worker process has only the built-ins
+    # registered); FAIL's alarm follows them.
+    transforms = [d.make_live(ctx) for d in c["live"]]
     thresholds: ThresholdSet | None = c["thresholds"]
     if thresholds is not None:
-        transforms.append(FailureMonitor(thresholds))
+        transforms.append(FailureMonitor(thresholds, detectors=c["fail_members"]))
     return TransformedEnv(env, Compose(*transforms))
 
 
@@ -232,7 +242,7 @@ def episode_files(out: str | Path) -> dict[int, Path]:
 
 def _write_episode(out: Path, index: int, traj: Any, meta: dict[str, str]) -> None:
     tensors = {}
-    for key, name in STEP_KEYS.items():
+    for key, name in step_keys().items():
         if key in traj.keys(True):
             tensors[name] = traj.get(key).detach().cpu().float().contiguous()
     success = bool(traj.get(("next", "success"))[-1].reshape(-1)[0])
@@ -346,7 +356,9 @@ def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> 
         "llmd_stats": stats.digest(),
         "acc": acc_settings(cfg, c.chunk_length),
     }
-    thresholds = ThresholdSet.load(cfg.thresholds, require=["llmd", "acc"], expected=binding)
+    from vlafail_rl.detectors import fail_members
+
+    thresholds = ThresholdSet.load(cfg.thresholds, require=fail_members(), expected=binding)
     return stats, thresholds
 
 
@@ -362,6 +374,7 @@ def _collect(
 ) -> None:
     from torchrl.collectors import Collector, MultiSyncCollector
 
+    from vlafail_rl.detectors import detectors, fail_members
     from vlafail_rl.policies import PolicyActor
 
     out = Path(cfg.out)
@@ -386,6 +399,8 @@ def _collect(
         "thresholds": thresholds,
         "v_min": cfg.v_min,
         "ema": cfg.ema,
+        "live": detectors("live"),
+        "fail_members": fail_members(),
     }
     makers = [
         functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])
@@ -527,8 +542,8 @@ def load_rollouts(path: str | Path, limit: int | None = None) -> list[Episode]:
 def calibrate_rollouts(
     episodes: list[Episode], alpha: float, bonferroni: bool = False, source: object = "the rollouts"
 ) -> Any:
-    """Thresholds for LLMD, ACC and FAIL from the successful episodes of one ID collection,
-    bound to the checkpoint, LLMD statistics and ACC settings that collected them.
+    """Thresholds for every live detector and FAIL from the successful episodes of one ID
+    collection, bound to the checkpoint, LLMD statistics and ACC settings that collected them.
 
     Raises:
         ValueError: for non-ID or mixed collections, or fewer successful episodes than
@@ -555,6 +570,10 @@ def calibrate_rollouts(
             f"needs at least {need} for a finite threshold (with fewer, FAIL never alarms); "
             "collect more calibration rollouts or raise --alpha"
         )
-    scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
-    ts = calibrate(scores, alpha, alpha_split="bonferroni" if bonferroni else "none")
+    from vlafail_rl.detectors import detectors, fail_members
+
+    names = [d.name for d in detectors("live") if d.calibrated and d.name in good[0].steps]
+    scores = {k: [e.steps[k].reshape(-1) for e in good] for k in names}
+    split = "bonferroni" if bonferroni else "none"
+    ts = calibrate(scores, alpha, fail_members=fail_members(), alpha_split=split)
     return replace(ts, bound_to=threshold_binding(episodes[0].meta))

@@ -19,22 +19,40 @@ from vlafail_rl.detectors.baselines import (
 )
 from vlafail_rl.detectors.fusion import empirical_rank, or_alarm, rank_fusion
 from vlafail_rl.detectors.llmd import LLMDAccumulator, LLMDStatistics
+from vlafail_rl.detectors.registry import (
+    Detector,
+    LiveContext,
+    detector_names,
+    detectors,
+    fail_members,
+    get_detector,
+    register_detector,
+    unregister_detector,
+)
 
 __all__ = [
     "ACCConfig",
     "ACCState",
+    "Detector",
     "LLMDAccumulator",
     "LLMDStatistics",
+    "LiveContext",
     "acc_raw",
     "acc_scores",
     "acc_step",
     "ace_cell_size",
     "ace_scores",
+    "detector_names",
+    "detectors",
     "diff_scores",
     "empirical_rank",
+    "fail_members",
+    "get_detector",
     "mmd_rbf_median",
     "or_alarm",
     "rank_fusion",
+    "register_detector",
     "sample_diff_inputs",
     "stac_scores",
+    "unregister_detector",
 ]

@@ -15,6 +15,7 @@ from vlafail_rl.training.trainer import PolicyArch
 __all__ = ["PRESETS", "PipelineConfig"]
 
 BASELINE_NAMES = ("ace", "stac", "diff")
+"""The paper's baselines, the default; any registered replay detector may be named."""
 
 
 @dataclass
@@ -54,7 +55,8 @@ class PipelineConfig:
     workers: int = 1
     """Collector worker processes."""
     baselines: tuple[str, ...] = BASELINE_NAMES
-    """Replay-scored baselines (ACE, STAC, Diff)."""
+    """Replay-scored detectors (the paper's baselines ACE, STAC, Diff; any registered replay
+    detector)."""
     samples: int = 32
     """Policy samples per step for the baselines (the paper: 32)."""
     ace_alpha: float = 0.1
@@ -102,11 +104,12 @@ class PipelineConfig:
             raise ValueError(
                 f"calibration_sizes must be positive ints, got {self.calibration_sizes!r}"
             )
-        unknown = sorted(set(self.baselines) - set(BASELINE_NAMES))
+        from vlafail_rl.detectors import detector_names
+
+        valid = detector_names("replay")
+        unknown = sorted(set(self.baselines) - set(valid))
         if unknown:
-            raise ValueError(
-                f"unknown baselines {unknown}; valid: {', '.join(BASELINE_NAMES)} (or none)"
-            )
+            raise ValueError(f"unknown baselines {unknown}; valid: {', '.join(valid)} (or none)")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must lie in (0, 1), got {self.alpha!r}")
         from vlafail_rl.calibration import min_calibration_size

@@ -17,20 +17,31 @@ import numpy as np
 
 from vlafail_rl.calibration import calibrate
 from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.detectors import rank_fusion
+from vlafail_rl.detectors import detectors, fail_members, rank_fusion
 from vlafail_rl.metrics.confidence import seed_confidence_interval
 from vlafail_rl.metrics.summary import evaluate_detectors
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 
-__all__ = ["MAIN_ORDER", "aggregate_seeds", "evaluate_scores", "evaluate_stage"]
-
-MAIN_ORDER = ("ace", "diff", "stac", "acc", "llmd", "fail")
-"""Row order of the main table (the paper's Table 1)."""
+__all__ = ["aggregate_seeds", "evaluate_scores", "evaluate_stage", "fused_scores"]
 
 
 def _main_detectors(available: Sequence[str]) -> list[str]:
-    return [d for d in MAIN_ORDER if d != "fail" and d in available]
+    """The registered, scored detectors present in ``available``, in table order."""
+    return [d.name for d in detectors(("live", "replay")) if d.name in available]
+
+
+def fused_scores(scores: dict[str, list[np.ndarray]]) -> list[np.ndarray]:
+    """FAIL's threshold-free score: the rank fusion of its registered members' scores.
+
+    Raises:
+        ValueError: naming the members without scores.
+    """
+    members = fail_members()
+    missing = [m for m in members if m not in scores]
+    if missing:
+        raise ValueError(f"scores lack FAIL's members {missing} (have {sorted(scores)})")
+    return rank_fusion(*(scores[m] for m in members))
 
 
 def evaluate_scores(
@@ -47,25 +58,25 @@ def evaluate_scores(
         "thresholds": {n: {detector: tau}}, "num_calibration": {n: used}, "ablations": rows}``.
     """
     main = _main_detectors(list(test))
-    if not {"llmd", "acc"} <= set(main):
-        raise ValueError(f"scores lack LLMD or ACC (have {sorted(test)})")
-    fused = rank_fusion(test["llmd"], test["acc"])
-    n_good = len(calibration["llmd"])
+    fused = fused_scores(test)
+    n_good = len(calibration[fail_members()[0]])
     by_size: dict[str, Any] = {}
     thresholds: dict[str, Any] = {}
     used: dict[str, int] = {}
     for n in sorted(set(calibration_sizes)):
         k = min(n, n_good)
-        ts = calibrate({d: calibration[d][:k] for d in main}, alpha)
+        ts = calibrate({d: calibration[d][:k] for d in main}, alpha, fail_members=fail_members())
         taus = {d: ts[d] for d in main}
         thresholds[str(n)] = taus
         used[str(n)] = k
-        by_size[str(n)] = evaluate_detectors({d: test[d] for d in main}, failed, taus, fused)
+        by_size[str(n)] = evaluate_detectors(
+            {d: test[d] for d in main}, failed, taus, fused, fail_members()
+        )
     largest = str(max(calibration_sizes))
     ablation_names = [d for d in test if d.startswith(("llmd_global", "acc_"))]
     ablations = {}
     if ablation_names:
-        names = ["llmd", "acc", *ablation_names]
+        names = [*fail_members(), *ablation_names]
         ablations = evaluate_detectors({d: test[d] for d in names}, failed)
     return {
         "rows": by_size[largest],

@@ -14,27 +14,23 @@ from typing import Any
 
 import numpy as np
 
+from vlafail_rl.detectors.registry import fail_members
 from vlafail_rl.metrics.pdt import pdt_curve
 from vlafail_rl.metrics.pr import pr_curve
 
 __all__ = ["curves_figure", "overhead_figure", "traces_figure"]
 
-TITLES = {
-    "ace": "ACE",
-    "diff": "Diff",
-    "stac": "STAC",
-    "acc": "ACC",
-    "llmd": "LLMD",
-    "fail": "FAIL",
-}
-COLORS = {
-    "ace": "#8c8c8c",
-    "diff": "#b07aa1",
-    "stac": "#9c755f",
-    "acc": "#f28e2b",
-    "llmd": "#4e79a7",
-    "fail": "#e15759",
-}
+
+def _title(name: str) -> str:
+    from vlafail_rl.detectors.registry import title
+
+    return title(name)
+
+
+def _color(name: str) -> str:
+    from vlafail_rl.detectors import detectors
+
+    return next((d.color for d in detectors() if d.name == name), "#7f7f7f")
 
 
 def _plt():
@@ -53,7 +49,7 @@ def curves_figure(
     plt = _plt()
     fig, (ax_pr, ax_pdt) = plt.subplots(1, 2, figsize=(10, 4))
     for name, s in scores.items():
-        color = COLORS.get(name)
+        color = _color(name)
         width = 2.2 if name == "fail" else 1.4
         pr = pr_curve(s, failed)
         ax_pr.step(
@@ -62,7 +58,7 @@ def curves_figure(
             where="post",
             color=color,
             lw=width,
-            label=f"{TITLES.get(name, name)} ({pr.average_precision:.2f})",
+            label=f"{_title(name)} ({pr.average_precision:.2f})",
         )
         pdt = pdt_curve(s, failed)
         ax_pdt.step(
@@ -71,7 +67,7 @@ def curves_figure(
             where="post",
             color=color,
             lw=width,
-            label=f"{TITLES.get(name, name)} ({pdt.area:.2f})",
+            label=f"{_title(name)} ({pdt.area:.2f})",
         )
     ax_pr.set(
         xlabel="recall",
@@ -105,7 +101,7 @@ def pick_examples(
     """A successful episode without alarm (else any) and a failed one with an alarm (else any)."""
 
     def alarmed(k: int) -> bool:
-        return bool(any((scores[d][k] > thresholds[d]).any() for d in ("llmd", "acc")))
+        return bool(any((scores[d][k] > thresholds[d]).any() for d in fail_members()))
 
     good = [k for k, m in enumerate(meta) if m["success"]]
     bad = [k for k, m in enumerate(meta) if not m["success"]]
@@ -127,22 +123,26 @@ def traces_figure(
     if not chosen:
         return None
     plt = _plt()
-    fig, axes = plt.subplots(2, len(chosen), figsize=(5 * len(chosen), 5), squeeze=False)
+    rows = len(fail_members())
+    fig, axes = plt.subplots(
+        rows, len(chosen), figsize=(5 * len(chosen), 2.5 * rows), squeeze=False
+    )
     for col, (k, label) in enumerate(chosen):
         m = meta[k]
-        alarm = np.zeros(scores["llmd"][k].size, dtype=bool)
-        for d in ("llmd", "acc"):
+        members = fail_members()  # one panel per FAIL member
+        alarm = np.zeros(scores[members[0]][k].size, dtype=bool)
+        for d in members:
             alarm |= scores[d][k] > thresholds[d]
         first = int(np.argmax(alarm)) if alarm.any() else None
-        for row, d in enumerate(("llmd", "acc")):
+        for row, d in enumerate(members):
             ax = axes[row][col]
-            ax.plot(scores[d][k], color=COLORS[d], marker=".", lw=1.4, label=TITLES[d])
+            ax.plot(scores[d][k], color=_color(d), marker=".", lw=1.4, label=_title(d))
             ax.axhline(thresholds[d], color="k", ls="--", lw=1, label="threshold")
             if first is not None:
-                ax.axvline(first, color=COLORS["fail"], lw=1.5, label="FAIL first alarm")
+                ax.axvline(first, color=_color("fail"), lw=1.5, label="FAIL first alarm")
             if row == 0:
                 ax.set_title(f"{task} {m['suite']} #{m['index']}: {label}")
-            ax.set(xlabel="policy query", ylabel=TITLES[d])
+            ax.set(xlabel="policy query", ylabel=_title(d))
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()

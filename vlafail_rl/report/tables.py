@@ -22,17 +22,31 @@ __all__ = [
     "threshold_tables",
 ]
 
-DETECTOR_TITLES = {
-    "ace": "ACE",
-    "diff": "Diff",
-    "stac": "STAC",
-    "acc": "ACC",
-    "llmd": "LLMD",
-    "fail": "FAIL",
+_ABLATION_TITLES = {
     "llmd_global": "LLMD (global)",
     "acc_novnorm": "ACC (no velocity norm.)",
 }
-ORDER = ("ace", "diff", "stac", "acc", "llmd", "fail")
+
+
+def _title(name: str) -> str:
+    """A detector's title from the registry (ablation variants: their own titles)."""
+    from vlafail_rl.detectors.registry import title
+
+    return _ABLATION_TITLES.get(name) or title(name)
+
+
+def _is_fused(name: str) -> bool:
+    from vlafail_rl.detectors import detector_names
+
+    return name in detector_names("fused")
+
+
+def _order() -> list[str]:
+    from vlafail_rl.detectors import detector_names
+
+    return detector_names()
+
+
 THRESHOLD_METRICS = (
     ("tpr", "Rec"),
     ("precision", "Prec"),
@@ -108,7 +122,7 @@ def ranks(values: Mapping[str, float], higher_better: bool) -> dict[str, int]:
 
 def _detectors(docs: Sequence[Mapping[str, Any]]) -> list[str]:
     present = set().union(*(d["summary"].keys() for d in docs))
-    return [d for d in ORDER if d in present]
+    return [d for d in _order() if d in present]
 
 
 def main_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
@@ -147,7 +161,7 @@ def main_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
             if max(seeds) > 1
             else "One seed (no CI); ¹²³ mark the best three per row, the best in bold."
         )
-        tables.append(Table(title, ["Task", *(DETECTOR_TITLES[d] for d in dets)], rows, note, bold))
+        tables.append(Table(title, ["Task", *(_title(d) for d in dets)], rows, note, bold))
     return tables
 
 
@@ -159,12 +173,12 @@ def threshold_tables(docs: Sequence[Mapping[str, Any]], alpha: float) -> list[Ta
             used = doc["num_calibration"][n]
             taus = doc["thresholds"][n]
             rows = []
-            for d in [d for d in ORDER if d in summary]:
+            for d in [d for d in _order() if d in summary]:
                 tau = taus.get(d)
                 rows.append(
                     [
-                        DETECTOR_TITLES[d],
-                        "OR" if d == "fail" else ("inf" if tau is None else f"{tau:.4g}"),
+                        _title(d),
+                        "OR" if _is_fused(d) else ("inf" if tau is None else f"{tau:.4g}"),
                         *(fmt(summary[d].get(m)) for m, _ in THRESHOLD_METRICS),
                     ]
                 )
@@ -199,7 +213,7 @@ def ablation_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
             return f"ACC (O = {name[5:]})"
         if name == "acc":
             return "ACC (O = H - R)"
-        return DETECTOR_TITLES.get(name, name)
+        return _title(name)
 
     tables = []
     for metric, label in (("aucpr", "AUCPR"), ("aucpdt", "AUCPDT")):

@@ -1,0 +1,216 @@
+"""The detector registry: one entry per detector, iterated by everything that lists detectors.
+
+Collection (which transforms run live, which keys are stored), replay scoring, calibration,
+evaluation, the report's tables and figures, the W&B dashboard and the CLI all ask this
+registry instead of naming detectors. Adding a detector is one file (its score and, for a
+live one, its TorchRL transform) plus one :func:`register_detector` call::
+
+    register_detector(Detector(
+        name="jerk", title="Jerk", kind="live", live_key="jerk_score",
+        make_live=lambda ctx: JerkScore(executed=ctx.executed),
+    ))
+
+Kinds:
+
+- ``"live"``: a transform on the collector's env writes ``live_key`` into every step; the
+  score is stored in each episode file under ``name``.
+- ``"replay"``: computed offline on stored episodes by re-querying the policy
+  (:func:`vlafail_rl.data.replay.replay_scores`); ``replay(ctx)`` returns ``[T]`` scores.
+- ``"fused"``: FAIL, the OR (online) / rank fusion (offline) of the ``fail_member`` detectors.
+
+This module is pure Python: factories import what they need when called.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+__all__ = [
+    "Detector",
+    "LiveContext",
+    "detector_names",
+    "detectors",
+    "fail_members",
+    "get_detector",
+    "register_detector",
+    "title",
+    "unregister_detector",
+]
+
+Kind = Literal["live", "replay", "fused"]
+_KINDS = ("live", "replay", "fused")
+
+
+@dataclass(frozen=True)
+class LiveContext:
+    """What a live detector's transform factory may use (built once per collection env)."""
+
+    executed: int
+    chunk_length: int
+    llmd_stats: Any = None
+    acc_settings: dict[str, Any] = field(default_factory=dict)
+    """ACC's ``v_min`` and smoothing factor ``ema``."""
+
+
+@dataclass(frozen=True)
+class Detector:
+    """One detector's identity and how each part of the package obtains its scores.
+
+    Attributes:
+        name: the one name of its score everywhere (episode files, score tables, metrics).
+        title: its name in tables and figures.
+        kind: ``"live"``, ``"replay"`` or ``"fused"`` (see the module docstring).
+        order: position in tables and figures (ascending).
+        color: its colour in figures.
+        calibrated: gets a conformal threshold (rows in the threshold tables).
+        fail_member: one of the detectors FAIL combines.
+        live_key: for live detectors, the key its transform writes in a step's ``next``.
+        make_live: for live detectors, ``LiveContext -> TorchRL transform``.
+        replay: for replay detectors, ``ReplayContext -> [T] scores`` (see
+            :mod:`vlafail_rl.data.replay`).
+        uses_samples: a replay detector that reads the shared sampled chunks (ACE, STAC).
+        needs: optional policy capabilities it needs (e.g. ``("flow_loss",)``).
+        description: one line for help texts and the docs.
+    """
+
+    name: str
+    title: str
+    kind: Kind
+    order: int = 100
+    color: str = "#7f7f7f"
+    calibrated: bool = True
+    fail_member: bool = False
+    live_key: str | None = None
+    make_live: Callable[[LiveContext], Any] | None = None
+    replay: Callable[[Any], Any] | None = None
+    uses_samples: bool = False
+    needs: tuple[str, ...] = ()
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        if not self.name or not self.name.replace("_", "").isalnum():
+            raise ValueError(f"a detector name must be a non-empty identifier, got {self.name!r}")
+        if self.kind not in _KINDS:
+            raise ValueError(f"detector kind must be one of {_KINDS}, got {self.kind!r}")
+        if self.kind == "live" and (self.live_key is None or self.make_live is None):
+            raise ValueError(f"live detector {self.name!r} needs live_key and make_live")
+        if self.kind == "replay" and self.replay is None:
+            raise ValueError(f"replay detector {self.name!r} needs a replay function")
+
+
+_REGISTRY: dict[str, Detector] = {}
+
+
+def register_detector(detector: Detector, replace: bool = False) -> Detector:
+    """Adds a detector; ``replace`` allows overriding an entry of the same name."""
+    _builtin()
+    if detector.name in _REGISTRY and not replace:
+        raise ValueError(f"a detector named {detector.name!r} is registered already")
+    _REGISTRY[detector.name] = detector
+    return detector
+
+
+def unregister_detector(name: str) -> None:
+    """Removes a detector (e.g. one a test registered)."""
+    _builtin()
+    _REGISTRY.pop(name, None)
+
+
+def get_detector(name: str) -> Detector:
+    """The entry of ``name``; the error lists the registered names."""
+    _builtin()
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown detector {name!r}; registered: {', '.join(detector_names())}")
+    return _REGISTRY[name]
+
+
+def detectors(kind: Kind | Iterable[Kind] | None = None) -> list[Detector]:
+    """Registered detectors of ``kind`` (all when None), in table order.
+
+    Example:
+        >>> [d.name for d in detectors("live")]
+        ['acc', 'llmd']
+        >>> [d.name for d in detectors()]
+        ['ace', 'diff', 'stac', 'acc', 'llmd', 'fail']
+    """
+    _builtin()
+    kinds = set(_KINDS if kind is None else ([kind] if isinstance(kind, str) else kind))
+    return sorted((d for d in _REGISTRY.values() if d.kind in kinds), key=lambda d: d.order)
+
+
+def detector_names(kind: Kind | Iterable[Kind] | None = None) -> list[str]:
+    """Names of :func:`detectors` ``(kind)``."""
+    return [d.name for d in detectors(kind)]
+
+
+def fail_members() -> tuple[str, ...]:
+    """The detectors FAIL combines, in table order (``("acc", "llmd")`` by default)."""
+    return tuple(d.name for d in detectors() if d.fail_member)
+
+
+def title(name: str) -> str:
+    """A detector's title (the name itself for unregistered names, e.g. ablations)."""
+    _builtin()
+    return _REGISTRY[name].title if name in _REGISTRY else name
+
+
+# --------------------------------------------------------------------------- built-ins
+def _llmd_live(ctx: LiveContext) -> Any:
+    from vlafail_rl.transforms import LLMDScore
+
+    return LLMDScore(ctx.llmd_stats)
+
+
+def _acc_live(ctx: LiveContext) -> Any:
+    from vlafail_rl.transforms import ACCScore
+
+    s = ctx.acc_settings
+    return ACCScore(executed=ctx.executed, v_min=s.get("v_min", 1e-3), alpha=s.get("ema", 0.9))
+
+
+def _ace_replay(ctx: Any) -> Any:
+    from vlafail_rl.detectors.baselines import ace_scores
+
+    if ctx.cell_size is None:
+        raise ValueError("ACE needs a cell size (from successful calibration episodes)")
+    return ace_scores(ctx.sampled(), ctx.cell_size)
+
+
+def _stac_replay(ctx: Any) -> Any:
+    from vlafail_rl.detectors.baselines import stac_scores
+
+    return stac_scores(ctx.sampled(), executed=ctx.policy.executed)
+
+
+def _diff_replay(ctx: Any) -> Any:
+    import torch
+
+    p = ctx.policy
+    steps = ctx.batch.batch_size[0]
+    t = torch.rand(steps, ctx.samples, generator=ctx.generator)
+    noise = torch.randn(steps, ctx.samples, *p.noise_shape, generator=ctx.generator)
+    with torch.no_grad():
+        return p.flow_loss(ctx.batch, ctx.chunks, t, noise)
+
+
+_BUILTIN = (
+    Detector("ace", "ACE", "replay", 10, "#8c8c8c", replay=_ace_replay, uses_samples=True,
+             description="action-chunk entropy of sampled chunks (FIPER)"),
+    Detector("diff", "Diff", "replay", 20, "#b07aa1", replay=_diff_replay, needs=("flow_loss",),
+             description="flow-matching loss against the executed chunk (Diff-DAgger)"),
+    Detector("stac", "STAC", "replay", 30, "#9c755f", replay=_stac_replay, uses_samples=True,
+             description="MMD between consecutive steps' sampled chunks (Sentinel)"),
+    Detector("acc", "ACC", "live", 40, "#f28e2b", fail_member=True, live_key="acc_score",
+             make_live=_acc_live, description="action-chunk consistency"),
+    Detector("llmd", "LLMD", "live", 50, "#4e79a7", fail_member=True, live_key="llmd_score",
+             make_live=_llmd_live, description="last-layer Mahalanobis distance"),
+    Detector("fail", "FAIL", "fused", 60, "#e15759", calibrated=False,
+             description="LLMD OR ACC (online), their rank fusion (offline)"),
+)  # fmt: skip
+
+
+def _builtin() -> None:
+    if not _REGISTRY:
+        _REGISTRY.update({d.name: d for d in _BUILTIN})
