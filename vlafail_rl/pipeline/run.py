@@ -1,5 +1,10 @@
 """``run_pipeline``: every task's stages, then the report and the W&B dashboard.
 
+W&B (unless ``wandb_mode="disabled"``): the ``pipeline-<label>`` run is created when the
+pipeline starts and logs each stage as it finishes or is skipped, and each task's results when
+its ``evaluate`` stage is done; ``vlafail report`` logs a ``report-<label>`` run; both share the
+group and tags of the training runs (see :mod:`vlafail_rl.report.dashboard`).
+
 One writer per run folder: :func:`run_pipeline` and :func:`report_from_cache` hold an
 :class:`~vlafail_rl._io.OutputLock` on it for their whole duration, so a second
 ``vlafail pipeline`` on the same run folder fails at once with
@@ -14,7 +19,7 @@ from typing import Any
 
 from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, read_json
 from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.pipeline.cache import StageCache, stage_result
+from vlafail_rl.pipeline.cache import StageCache, stage_hook, stage_result
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages import run_task
 
@@ -75,6 +80,45 @@ def _run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
     config_path = cfg.run_dir / "config.json"
     if not config_path.is_file() or config_path.read_text() != config_text:
         atomic_write_text(config_path, config_text)
+    wb = None
+    if cfg.wandb_mode != "disabled":
+        from vlafail_rl.report.dashboard import WandbRun
+
+        wb = WandbRun(cfg.run_dir, cfg.to_dict(), cfg.tasks, "pipeline", cfg.wandb_mode)
+    try:
+        with stage_hook(None if wb is None else wb.on_stage):
+            runs, report, events = _stages(cfg)
+        if wb is not None:
+            try:
+                wb.log_report(report)
+            except Exception:
+                logger.exception("W&B: logging the report failed")
+    except BaseException:
+        if wb is not None:
+            try:
+                _write_sync(cfg.run_dir, wb.finish(exit_code=1))
+            except Exception:
+                logger.exception("W&B: finishing the failed pipeline's run failed")
+        raise
+    sync = None
+    if wb is not None:
+        sync = wb.finish()
+        _write_sync(cfg.run_dir, sync)
+    return {"runs": runs, "report": report, "events": events, "wandb_sync": sync}
+
+
+def _write_sync(run_dir: Path, sync: str | None) -> None:
+    """Writes ``wandb_sync.txt`` (the command uploading every run of the group) if it changed."""
+    path = run_dir / "wandb_sync.txt"
+    text = (sync or "") + "\n"
+    if not path.is_file() or path.read_text() != text:
+        atomic_write_text(path, text)
+    if sync:
+        logger.info("W&B (offline): %s", sync)
+
+
+def _stages(cfg: PipelineConfig) -> tuple[list[dict[str, Any]], dict[str, Any], list]:
+    """Every task's stages, then the report stage: (per-task results, report, events)."""
     runs = []
     events: list[tuple[str, str]] = []
     for task in cfg.tasks:
@@ -100,21 +144,7 @@ def _run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
 
     report = cache.run("report", inputs, make)
     events += cache.events
-    sync = None
-    if cache.events[-1][1] == "ran" and cfg.wandb_mode != "disabled":
-        from vlafail_rl.report.dashboard import log_to_wandb
-
-        sync = log_to_wandb(
-            cfg.run_dir,
-            cfg.to_dict(),
-            runs,
-            {k: Path(v) for k, v in report.items()},
-            cfg.wandb_mode,
-        )
-        atomic_write_text(cfg.run_dir / "wandb_sync.txt", (sync or "") + "\n")
-    elif (cfg.run_dir / "wandb_sync.txt").is_file():
-        sync = (cfg.run_dir / "wandb_sync.txt").read_text().strip() or None
-    return {"runs": runs, "report": report, "events": events, "wandb_sync": sync}
+    return runs, report, events
 
 
 def load_task_results(run_dir: Path, task: str) -> dict[str, Any] | None:
@@ -162,11 +192,18 @@ def report_from_cache(
     tasks: tuple[str, ...],
     out: Path | None = None,
     figures: bool = True,
+    wandb_mode: str | None = None,
 ) -> dict[str, Any]:
     """Rebuilds the report from the finished tasks of a run directory (computes nothing).
 
     Each task keeps the seeds it was run with. Tasks without a finished ``evaluate`` stage
-    are left out and named in the result.
+    are left out and named in the result. The rebuilt report is logged as a
+    ``report-<label>`` W&B run in the run folder's group (``wandb_mode``: offline, online or
+    disabled; None: the run's own ``wandb_mode``, offline if its config has none).
+
+    Returns:
+        ``{"runs", "report": {"markdown", "html", "metrics"}, "missing": tasks left out,
+        "wandb_sync": command or None}``.
 
     Raises:
         FileNotFoundError: if ``run_dir`` is missing or holds no finished task.
@@ -178,11 +215,11 @@ def report_from_cache(
         raise FileNotFoundError(f"no run folder {run_dir}")
     out = check_output_dir(out if out is not None else run_dir / "report", "--out")
     with OutputLock(run_dir, "vlafail pipeline report"):
-        return _report_from_cache(run_dir, tasks, out, figures)
+        return _report_from_cache(run_dir, tasks, out, figures, wandb_mode)
 
 
 def _report_from_cache(
-    run_dir: Path, tasks: tuple[str, ...], out: Path, figures: bool
+    run_dir: Path, tasks: tuple[str, ...], out: Path, figures: bool, wandb_mode: str | None
 ) -> dict[str, Any]:
     from vlafail_rl.report.build import build_report
 
@@ -201,4 +238,16 @@ def _report_from_cache(
     }
     extra = [s for s in [_overhead_section(run_dir / "overhead.json")] if s is not None]
     paths = build_report(out, runs, config, figures, extra)
-    return {"runs": runs, "report": {k: str(v) for k, v in paths.items()}, "missing": missing}
+    report = {k: str(v) for k, v in paths.items()}
+    mode = wandb_mode or config.get("wandb_mode") or "offline"
+    sync = None
+    if mode != "disabled":
+        from vlafail_rl.report.dashboard import log_report_run
+
+        try:
+            sync = log_report_run(run_dir, config, runs, report, mode)
+        except Exception:
+            logger.exception("W&B: logging the rebuilt report failed")
+        if sync:
+            logger.info("W&B (offline): %s", sync)
+    return {"runs": runs, "report": report, "missing": missing, "wandb_sync": sync}

@@ -101,6 +101,9 @@ def _train_stage(
     }
 
     def make(d: Path) -> dict[str, Any]:
+        from vlafail_rl.report.dashboard import run_labels
+
+        labels = run_labels(cfg.run_dir, cfg.tasks)  # the W&B group of every run of run_dir
         summary = train(
             TrainConfig(
                 task=task,
@@ -114,6 +117,9 @@ def _train_stage(
                 seed=cfg.seed,
                 wandb=cfg.wandb_mode != "disabled",
                 wandb_mode=cfg.wandb_mode,
+                wandb_group=labels.group,
+                wandb_name=labels.name("train", task),
+                wandb_tags=labels.tags,
             )
         )
         return {k: summary[k] for k in ("checkpoint", "fingerprint", "id_success", "train_seconds")}

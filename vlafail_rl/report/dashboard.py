@@ -1,10 +1,34 @@
-"""Weights & Biases dashboard of a pipeline run (offline by default).
+"""Weights & Biases runs of a pipeline run folder: one group, logged live, artifacts with lineage.
 
-One W&B run per pipeline run: the config; every metric as a summary scalar
-(``<task>/<detector>/<metric>``); the main and threshold tables as ``wandb.Table``s; PR and
-PDT curves as W&B line plots; the report's figures as images; and artifacts holding each
-task's LLMD statistics and thresholds and the report itself. Compare runs in the W&B UI by
-grouping on the ``preset`` and ``tasks`` config keys (see docs/results.md).
+Every W&B run made for one run folder shares a **group** (the folder's resolved path) and
+**tags** (its tasks, and the preset's name when known), and is named after what it is and the
+folder's *label* (the preset's name, e.g. ``quick``, else the folder's name):
+
+- ``train-<task>-<label>`` (job type ``train``): the trainer's TorchRL ``WandbLogger`` run, with
+  the loss / learning-rate / gradient-norm curves and the ``<task>-checkpoint`` artifact
+  (alias ``fp-<fingerprint>``);
+- ``pipeline-<label>`` (``pipeline``): created when ``vlafail pipeline`` starts; logs every stage
+  as it finishes or is skipped and, once a task's ``evaluate`` stage is done, that task's
+  metrics, tables, PR / PDT curves and its ``<task>-llmd`` and ``<task>-thresholds`` artifacts;
+  at the end the report's figures and the ``report-<label>`` artifact;
+- ``report-<label>`` (``report``): each ``vlafail report`` rebuild of the report;
+- ``checkpoint-<task>-<label>`` (``checkpoint``): only for a checkpoint no training run of the
+  folder logged (an external ``ckpt_root``).
+
+Summary keys, the same for every detector (NaN and missing values are written as ``null``):
+``<task>/<detector>/<metric>/mean`` and ``.../ci`` (95% CI half-width over seeds, ``null``
+with one seed) for every metric of :data:`METRICS`; ``<task>/ablations/<variant>/<metric>``
+(seed 0); ``<task>/suites/<suite>/{episodes,failures,success_rate}`` and
+``<task>/suites/<suite>/<detector>/recall`` (seed 0, at the main calibrated threshold);
+``<task>/{num_seeds,num_test,num_failed,id_success}``; ``stages/<task>/<stage>/{seconds,event}``.
+
+Offline (the default) every run lies under the run folder (``<run_dir>/wandb`` and
+``<run_dir>/<task>/train/wandb``): :func:`sync_command` is the ``wandb sync`` that uploads them
+all, and :func:`read_offline_run` reads a run back from its ``.wandb`` file. W&B refuses
+``use_artifact`` offline, so the artifacts a run uses are recorded in its config
+(``artifact_uses``) and in the report artifact's metadata (``uses``); online, the run calls
+``use_artifact`` itself, and ``scripts/wandb_dashboard.py --link`` records the use of synced
+offline runs. See docs/dashboards.md.
 """
 
 from __future__ import annotations
@@ -12,68 +36,585 @@ from __future__ import annotations
 import json
 import logging
 import math
-from collections.abc import Mapping, Sequence
+import re
+import shlex
+import shutil
+import struct
+import zlib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["log_to_wandb"]
+from vlafail_rl.metrics.summary import THRESHOLD_COLUMNS
+
+__all__ = [
+    "METRICS",
+    "PROJECT",
+    "OfflineRun",
+    "RunLabels",
+    "WandbRun",
+    "checkpoint_alias",
+    "checkpoint_artifact",
+    "checkpoint_ref",
+    "group_runs",
+    "log_report_run",
+    "read_offline_run",
+    "run_labels",
+    "suite_recall",
+    "sync_command",
+    "task_summary",
+    "wandb_dirs",
+]
 
 logger = logging.getLogger(__name__)
 
+PROJECT = "vlafail-rl"
+"""The W&B project every run logs to."""
+METRICS = ("aucpr", "aucpdt", *THRESHOLD_COLUMNS)
+"""Every detector's summary metrics, in this order (missing ones are written as null)."""
 
-def _clean(v: Any) -> float | None:
-    return None if v is None or (isinstance(v, float) and math.isnan(v)) else float(v)
+
+def _num(value: Any) -> float | None:
+    """A finite float, or None (for None, NaN, inf and anything that is not a number)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    return float(value) if math.isfinite(value) else None
 
 
-def log_to_wandb(
-    run_dir: Path,
-    config: Mapping[str, Any],
-    runs: Sequence[Mapping[str, Any]],
-    report: Mapping[str, Path],
-    mode: str = "offline",
-) -> str | None:
-    """Logs the pipeline's results; returns the ``wandb sync`` command for offline runs."""
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=str))
+
+
+def _artifact_name(text: str) -> str:
+    """``text`` with the characters W&B refuses in artifact names replaced by ``_``."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", text)
+
+
+# --- names, group and tags ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RunLabels:
+    """Group, tags and name parts of the W&B runs of one run folder."""
+
+    group: str
+    """The run folder, resolved."""
+    label: str
+    """The preset's name when known, else the run folder's name."""
+    preset: str | None
+    tags: tuple[str, ...]
+    """The tasks, then the preset's name when known."""
+
+    def name(self, kind: str, task: str | None = None) -> str:
+        """A run's name, e.g. ``train-PickCube-quick`` or ``pipeline-quick``."""
+        return "-".join(p for p in (kind, task, self.label) if p)
+
+
+def run_labels(
+    run_dir: str | Path, tasks: Sequence[str], config: Mapping[str, Any] | None = None
+) -> RunLabels:
+    """The labels of a run folder's W&B runs.
+
+    The preset is ``config["preset"]`` when given, else the folder's name when it names a
+    preset (``runs/pipeline/quick``), else unknown.
+
+    Example:
+        >>> labels = run_labels("/runs/pipeline/quick", ["PickCube"])
+        >>> labels.name("train", "PickCube"), labels.tags
+        ('train-PickCube-quick', ('PickCube', 'quick'))
+    """
+    from vlafail_rl.pipeline.config import PRESETS
+
+    folder = Path(run_dir).resolve()
+    preset = (config or {}).get("preset")
+    if not isinstance(preset, str) or not preset:
+        preset = folder.name if folder.name in PRESETS else None
+    tags = tuple(dict.fromkeys([*tasks, *([preset] if preset else [])]))
+    return RunLabels(str(folder), preset or folder.name, preset, tags)
+
+
+def checkpoint_alias(fingerprint: str) -> str:
+    """The alias naming one checkpoint version: ``fp-<fingerprint>``."""
+    return f"fp-{fingerprint}"
+
+
+def checkpoint_ref(task: str, fingerprint: str) -> str:
+    """``<task>-checkpoint:fp-<fingerprint>``: the checkpoint artifact version of a policy."""
+    return f"{_artifact_name(task)}-checkpoint:{checkpoint_alias(fingerprint)}"
+
+
+def checkpoint_artifact(
+    task: str, checkpoint: str | Path, fingerprint: str, metadata: Mapping[str, Any] | None = None
+) -> Any:
+    """A ``wandb.Artifact`` (type ``model``) holding a checkpoint folder's files."""
     import wandb
 
-    from vlafail_rl.detectors import rank_fusion
-    from vlafail_rl.metrics.pdt import pdt_curve
-    from vlafail_rl.metrics.pr import pr_curve
-    from vlafail_rl.pipeline.stages import load_scores
+    meta = {"task": task, "fingerprint": fingerprint, **_jsonable(dict(metadata or {}))}
+    art = wandb.Artifact(f"{_artifact_name(task)}-checkpoint", type="model", metadata=meta)
+    art.add_dir(str(checkpoint), name="checkpoint")
+    return art
 
-    run = wandb.init(
-        project="vlafail-rl",
-        name=f"pipeline-{Path(run_dir).name}",
-        dir=str(run_dir),
-        mode=mode,
-        config=json.loads(json.dumps(dict(config), default=str)),
-        job_type="pipeline",
-        settings=wandb.Settings(silent=True),
-    )
-    try:
-        columns = ["task", "detector", "aucpr", "aucpr_ci", "aucpdt", "aucpdt_ci"]
-        thr_cols = ["tpr", "precision", "accuracy", "wacc", "f1", "tnr"]
-        main = wandb.Table(columns=columns + thr_cols)
-        for r in runs:
-            doc = json.loads(Path(r["metrics"]["path"]).read_text())
-            task = doc["task"]
-            for det, metrics in doc["summary"].items():
-                for name, stat in metrics.items():
-                    if _clean(stat["mean"]) is not None:
-                        run.summary[f"{task}/{det}/{name}"] = stat["mean"]
-                main.add_data(
-                    task,
-                    det,
-                    _clean(metrics["aucpr"]["mean"]),
-                    _clean(metrics["aucpr"]["half_width"]),
-                    _clean(metrics["aucpdt"]["mean"]),
-                    _clean(metrics["aucpdt"]["half_width"]),
-                    *(_clean(metrics.get(c, {}).get("mean")) for c in thr_cols),
+
+# --- what is logged: pure functions of metrics.json and the scores -------------------------
+
+
+def _metric_names(rows: Mapping[str, Mapping[str, Any]], canonical: Sequence[str]) -> list[str]:
+    extra = sorted({m for row in rows.values() for m in row} - set(canonical))
+    return [*canonical, *extra]
+
+
+def task_summary(doc: Mapping[str, Any]) -> dict[str, float | None]:
+    """The summary values of one task's ``metrics.json`` (evaluate stage).
+
+    Every detector gets the same keys: ``<task>/<detector>/<metric>/mean`` and ``.../ci`` for
+    each metric of :data:`METRICS` (and any other the file holds), None where the value is
+    missing or NaN.
+
+    Example:
+        >>> doc = {"task": "T", "num_seeds": 1, "summary": {
+        ...     "ace": {"aucpr": {"mean": 0.5, "half_width": float("nan")}},
+        ...     "fail": {"aucpr": {"mean": 0.9, "half_width": float("nan")},
+        ...              "detection_time": {"mean": 0.3, "half_width": float("nan")}}}}
+        >>> s = task_summary(doc)
+        >>> s["T/ace/detection_time/mean"], s["T/fail/detection_time/mean"], s["T/ace/aucpr/ci"]
+        (None, 0.3, None)
+    """
+    task = doc["task"]
+    out: dict[str, float | None] = {
+        f"{task}/{k}": _num(doc.get(k)) for k in ("num_seeds", "num_test", "num_failed")
+    }
+    rows = doc["summary"]
+    for det, row in rows.items():
+        for m in _metric_names(rows, METRICS):
+            stat = row.get(m) or {}
+            out[f"{task}/{det}/{m}/mean"] = _num(stat.get("mean"))
+            out[f"{task}/{det}/{m}/ci"] = _num(stat.get("half_width"))
+    ablations = doc.get("ablations") or {}
+    for variant, row in ablations.items():
+        for m in _metric_names(ablations, ("aucpr", "aucpdt")):
+            out[f"{task}/ablations/{variant}/{m}"] = _num(row.get(m))
+    for suite, row in (doc.get("suites") or {}).items():
+        for k in ("episodes", "success_rate"):
+            out[f"{task}/suites/{suite}/{k}"] = _num(row.get(k))
+    return out
+
+
+def suite_recall(doc: Mapping[str, Any], scores: Any) -> list[dict[str, Any]]:
+    """Per test suite: episodes, failures, success rate and each detector's recall.
+
+    Recall is the share of the suite's failed episodes on which the detector alarms at the
+    main calibrated threshold (the largest calibration size), on the seed-0 scores
+    (``scores``: a :class:`~vlafail_rl.pipeline.stages.TaskScores`); FAIL alarms when LLMD or
+    ACC does. None where the suite has no failure or the detector no threshold.
+    """
+    from vlafail_rl.metrics.summary import fail_alarm_indicator
+    from vlafail_rl.metrics.thresholded import threshold_metrics
+
+    n_main = str(max(int(n) for n in doc["thresholds"]))
+    taus = {k: math.inf if v is None else float(v) for k, v in doc["thresholds"][n_main].items()}
+    rows = []
+    for suite in doc.get("suites") or {}:
+        idx = [i for i, m in enumerate(scores.test_meta) if m["suite"] == suite]
+        failed = scores.failed[idx]
+        row: dict[str, Any] = {
+            "suite": suite,
+            "episodes": len(idx),
+            "failures": int(failed.sum()),
+            "success_rate": 1.0 - float(failed.mean()) if idx else None,
+        }
+        for det in doc["summary"]:
+            members = ("llmd", "acc") if det == "fail" else (det,)
+            if (
+                not idx
+                or not failed.any()
+                or not all(m in taus and m in scores.test for m in members)
+            ):
+                row[det] = None
+                continue
+            subsets = [[scores.test[m][i] for i in idx] for m in members]
+            if det == "fail":
+                alarm = fail_alarm_indicator(subsets, [taus[m] for m in members])
+                row[det] = _num(threshold_metrics(alarm, failed, 0.5)["tpr"])
+            else:
+                row[det] = _num(threshold_metrics(subsets[0], failed, taus[det])["tpr"])
+        rows.append(row)
+    return rows
+
+
+def _curves(scores: Any) -> dict[str, Any]:
+    from vlafail_rl.detectors import rank_fusion
+
+    names = ("ace", "diff", "stac", "acc", "llmd")
+    curves = {d: scores.test[d] for d in names if d in scores.test}
+    curves["fail"] = rank_fusion(scores.test["llmd"], scores.test["acc"])
+    return curves
+
+
+# --- where the runs are, and the sync command ----------------------------------------------
+
+
+def wandb_dirs(run_dir: str | Path) -> list[Path]:
+    """The W&B folders of a run folder that hold runs: ``wandb`` and ``<task>/train/wandb``."""
+    root = Path(run_dir).resolve()
+    candidates = [root / "wandb", *sorted(root.glob("*/train/wandb"))]
+    return [d for d in candidates if d.is_dir() and any(d.glob("*/*.wandb"))]
+
+
+def sync_command(run_dir: str | Path) -> str | None:
+    """``wandb sync <dir> ...`` over every W&B folder of the run folder (None if none).
+
+    ``wandb sync`` takes a W&B folder as every run in it and skips runs already synced, so the
+    command uploads every run of the group, including those of later invocations.
+    """
+    dirs = wandb_dirs(run_dir)
+    if not dirs:
+        return None
+    return "wandb sync " + " ".join(shlex.quote(str(d)) for d in dirs)
+
+
+# --- reading runs back from their .wandb files ----------------------------------------------
+
+_BLOCK = 32768
+_HEADER = struct.Struct("<4sHB")
+_RECORD = struct.Struct("<IHB")
+_FULL, _FIRST, _MIDDLE, _LAST = 1, 2, 3, 4
+
+
+def _log_records(path: Path) -> Iterator[bytes]:
+    """The records of a W&B transaction log (LevelDB log format, ``:W&B`` header, CRC32)."""
+    data = path.read_bytes()
+    if len(data) < _HEADER.size or _HEADER.unpack_from(data)[:2] != (b":W&B", 0xBEE1):
+        raise ValueError(f"{path} is not a W&B run file (bad header)")
+    pos, pending = _HEADER.size, b""
+    while pos + _RECORD.size <= len(data):
+        left = _BLOCK - pos % _BLOCK
+        if left < _RECORD.size:  # block trailer: padding
+            pos += left
+            continue
+        crc, length, kind = _RECORD.unpack_from(data, pos)
+        if crc == length == kind == 0:  # zero padding up to the next block
+            pos += left
+            continue
+        chunk = data[pos + _RECORD.size : pos + _RECORD.size + length]
+        if len(chunk) < length:
+            break  # truncated tail of a run that is still being written
+        if zlib.crc32(chunk, zlib.crc32(bytes([kind]))) != crc:
+            raise ValueError(f"{path}: corrupt record at byte {pos} (checksum)")
+        pos += _RECORD.size + length
+        if kind == _FULL:
+            yield chunk
+        elif kind == _FIRST:
+            pending = chunk
+        elif kind == _MIDDLE:
+            pending += chunk
+        elif kind == _LAST:
+            yield pending + chunk
+
+
+@dataclass
+class OfflineRun:
+    """A W&B run as its ``.wandb`` file records it (what ``wandb sync`` would upload)."""
+
+    path: Path
+    """The run's folder (``.../wandb/offline-run-<time>-<id>``)."""
+    id: str = ""
+    project: str = ""
+    name: str = ""
+    group: str = ""
+    job_type: str = ""
+    tags: tuple[str, ...] = ()
+    config: dict[str, Any] = field(default_factory=dict)
+    summary: dict[str, Any] = field(default_factory=dict)
+    history: list[dict[str, Any]] = field(default_factory=list)
+    artifacts: list[dict[str, Any]] = field(default_factory=list)
+    """Logged artifacts: ``name``, ``type``, ``digest``, ``aliases``, ``metadata``, ``files``."""
+
+    def table(self, key: str) -> tuple[list[str], list[list[Any]]]:
+        """Columns and rows of the ``wandb.Table`` last logged under ``key``."""
+        ref = self.summary[key]
+        doc = json.loads((self.path / "files" / ref["path"]).read_text())
+        return list(doc["columns"]), [list(r) for r in doc["data"]]
+
+
+def _update(target: dict[str, Any], items: Any) -> dict[str, Any]:
+    """Applies the (nested) key / JSON value items of a record to ``target``."""
+    for item in items:
+        path = [item.key] if item.key else list(item.nested_key)
+        holder = target
+        for k in path[:-1]:
+            holder = holder.setdefault(k, {})
+        holder[path[-1]] = json.loads(item.value_json)
+    return target
+
+
+def _remove(target: dict[str, Any], items: Any) -> None:
+    for item in items:
+        path = [item.key] if item.key else list(item.nested_key)
+        holder = target
+        for k in path[:-1]:
+            holder = holder.get(k, {})
+        holder.pop(path[-1], None)
+
+
+def read_offline_run(path: str | Path) -> OfflineRun:
+    """Reads a run folder (or its ``.wandb`` file) back: config, summary, history, artifacts.
+
+    Raises:
+        ValueError: naming the file, if it is not a W&B run file or is corrupt, or the folder
+            holds no single ``.wandb`` file.
+    """
+    from wandb.proto import wandb_internal_pb2 as pb
+
+    path = Path(path)
+    files = [path] if path.suffix == ".wandb" else sorted(path.glob("*.wandb"))
+    if len(files) != 1:
+        raise ValueError(f"{path} holds {len(files)} .wandb files, expected one")
+    run = OfflineRun(path=files[0].parent.resolve())
+    for raw in _log_records(files[0]):
+        rec = pb.Record()
+        rec.ParseFromString(raw)
+        kind = rec.WhichOneof("record_type")
+        if kind == "run":
+            r = rec.run
+            run.id, run.project = r.run_id or run.id, r.project or run.project
+            run.name, run.group = r.display_name or run.name, r.run_group or run.group
+            run.job_type, run.tags = r.job_type or run.job_type, tuple(r.tags) or run.tags
+            _update(run.config, r.config.update)
+        elif kind == "config":
+            _update(run.config, rec.config.update)
+            _remove(run.config, rec.config.remove)
+        elif kind == "summary":
+            _update(run.summary, rec.summary.update)
+            _remove(run.summary, rec.summary.remove)
+        elif kind == "history":
+            run.history.append(_update({}, rec.history.item))
+        elif kind == "artifact":
+            a = rec.artifact
+            run.artifacts.append(
+                {
+                    "name": a.name,
+                    "type": a.type,
+                    "digest": a.digest,
+                    "aliases": list(a.aliases),
+                    "metadata": json.loads(a.metadata) if a.metadata else {},
+                    "files": {c.path: c.digest for c in a.manifest.contents},
+                }
+            )
+    return run
+
+
+def group_runs(run_dir: str | Path) -> list[OfflineRun]:
+    """Every W&B run written under a run folder (offline or online), oldest first."""
+    seen: dict[Path, OfflineRun] = {}
+    for d in wandb_dirs(run_dir):
+        for f in sorted(d.glob("*/*.wandb")):
+            folder = f.parent.resolve()
+            if folder not in seen:
+                seen[folder] = read_offline_run(f)
+    return sorted(seen.values(), key=lambda r: r.path.name.split("-", 2)[-1])
+
+
+def _has_artifact(folder: Path, name: str, alias: str) -> bool:
+    """Whether a run under the W&B folder ``folder`` logged artifact ``name`` with ``alias``."""
+    for f in sorted(folder.glob("*/*.wandb")):
+        try:
+            arts = read_offline_run(f).artifacts
+        except ValueError as err:
+            logger.warning("W&B: %s", err)
+            continue
+        if any(a["name"] == name and alias in a["aliases"] for a in arts):
+            return True
+    return False
+
+
+# --- the runs ---------------------------------------------------------------------------
+
+
+class WandbRun:
+    """One ``pipeline-<label>`` or ``report-<label>`` W&B run of a run folder.
+
+    Use :meth:`on_stage` as the stage hook (:func:`vlafail_rl.pipeline.cache.stage_hook`),
+    :meth:`log_task` and :meth:`log_report` for what it does not see, then :meth:`finish`.
+    Failures while logging a stage are logged as errors and do not stop the pipeline.
+    """
+
+    def __init__(
+        self,
+        run_dir: str | Path,
+        config: Mapping[str, Any],
+        tasks: Sequence[str],
+        kind: str = "pipeline",
+        mode: str = "offline",
+    ) -> None:
+        import wandb
+
+        self.run_dir = Path(run_dir).resolve()
+        self.kind = kind
+        self.mode = mode
+        self.labels = run_labels(self.run_dir, tasks, config)
+        self.ran_any = False
+        self._stages: list[list[Any]] = []
+        self._results: dict[str, dict[str, dict[str, Any]]] = {}
+        self._uses: dict[str, str] = {}
+        self._docs: list[dict[str, Any]] = []
+        self.run = self._init(kind, None)
+        labels = {"preset": self.labels.preset, "label": self.labels.label}
+        self.run.config.update({**_jsonable(dict(config)), **labels}, allow_val_change=True)
+        self._wandb = wandb
+
+    def _init(self, kind: str, task: str | None) -> Any:
+        import wandb
+
+        return wandb.init(
+            project=PROJECT,
+            name=self.labels.name(kind, task),
+            group=self.labels.group,
+            tags=list(self.labels.tags),
+            job_type=kind,
+            dir=str(self.run_dir),
+            mode=self.mode,
+            reinit="create_new",
+            settings=wandb.Settings(silent=True),
+        )
+
+    # stages
+
+    def on_stage(self, event: Any) -> None:
+        """The stage hook: logs the stage, and a task's results once its evaluation is done."""
+        root = Path(event.root).resolve()
+        task = root.name if root.parent == self.run_dir else None
+        try:
+            self.ran_any |= event.event == "ran"
+            where = f"{task}/{event.name}" if task else event.name
+            self._stages.append([task or "", event.name, event.event, event.seconds])
+            self.run.summary.update(
+                {f"stages/{where}/seconds": event.seconds, f"stages/{where}/event": event.event}
+            )
+            self.run.log(
+                {
+                    "stage/seconds": event.seconds,
+                    "stage/ran": int(event.event == "ran"),
+                    "stage/done": len(self._stages),
+                }
+            )
+            if task is None:
+                return
+            results = self._results.setdefault(task, {})
+            results[event.name] = event.result
+            if event.name == "train":
+                self.use_checkpoint(task, event.result)
+            elif event.name == "evaluate":
+                self.log_task(self._task_result(task))
+        except Exception:
+            logger.exception("W&B: logging stage %s of %s failed", event.name, root)
+
+    def _task_result(self, task: str) -> dict[str, Any]:
+        """A task's stage results in :func:`~vlafail_rl.pipeline.stages.run_task`'s layout."""
+        r = self._results[task]
+        scores = []
+        while f"scores-seed{len(scores)}" in r:
+            scores.append(r[f"scores-seed{len(scores)}"])
+        return {
+            "task": task,
+            "train": r.get("train") or {},
+            "thresholds": r.get("thresholds"),
+            "llmd": {k.removeprefix("llmd-"): v for k, v in r.items() if k.startswith("llmd-")},
+            "scores": scores,
+            "metrics": r["evaluate"],
+        }
+
+    # the checkpoint
+
+    def use_checkpoint(self, task: str, train: Mapping[str, Any]) -> None:
+        """Records that this run uses the task's checkpoint artifact (logging it if needed).
+
+        The artifact is the one a training run under the run folder logged; for a checkpoint
+        trained elsewhere (or without W&B) a ``checkpoint-<task>-<label>`` run logs it. Online
+        the run calls ``use_artifact``; offline (refused by W&B) the use is recorded in the
+        config's ``artifact_uses``.
+        """
+        fingerprint, ckpt = train.get("fingerprint"), train.get("checkpoint")
+        if not fingerprint or not ckpt:
+            return
+        ref = checkpoint_ref(task, fingerprint)
+        name, alias = ref.split(":")
+        train_dir = Path(ckpt).resolve().parent
+        logged = train_dir.is_relative_to(self.run_dir) and _has_artifact(
+            train_dir / "wandb", name, alias
+        )
+        if not logged:
+            run = self._init("checkpoint", task)
+            try:
+                meta = {k: train.get(k) for k in ("id_success", "train_seconds")}
+                run.log_artifact(
+                    checkpoint_artifact(task, ckpt, fingerprint, meta), aliases=["latest", alias]
                 )
-            ts = load_scores(r["scores"][0]["path"])
-            curves = {d: ts.test[d] for d in ("ace", "diff", "stac", "acc", "llmd") if d in ts.test}
-            curves["fail"] = rank_fusion(ts.test["llmd"], ts.test["acc"])
+            finally:
+                run.finish()
+        self._uses[task] = ref
+        self.run.config.update(
+            {"artifact_uses": sorted(set(self._uses.values()))}, allow_val_change=True
+        )
+        if self.mode == "online":
+            try:
+                self.run.use_artifact(ref)
+            except Exception as err:  # e.g. the training run was offline and is not synced
+                logger.warning("W&B: could not use artifact %s: %s", ref, err)
+
+    # a task's results
+
+    def log_task(self, result: Mapping[str, Any]) -> None:
+        """Logs a task's metrics, tables, curves (and, for a pipeline run, its artifacts).
+
+        Args:
+            result: the task's stage results as :func:`~vlafail_rl.pipeline.stages.run_task`
+                returns them (``metrics``, ``scores``, ``train``, ``llmd``, ``thresholds``).
+        """
+        from vlafail_rl.metrics.pdt import pdt_curve
+        from vlafail_rl.metrics.pr import pr_curve
+        from vlafail_rl.pipeline.stages import load_scores
+
+        wandb = self._wandb
+        doc = json.loads(Path(result["metrics"]["path"]).read_text())
+        task = doc["task"]
+        self._docs.append(doc)
+        values = task_summary(doc)
+        values[f"{task}/id_success"] = _num((result.get("train") or {}).get("id_success"))
+        metrics = _metric_names(doc["summary"], METRICS)
+        cols = ["detector", *(f"{m}{s}" for m in metrics for s in ("", "_ci"))]
+        logged: dict[str, Any] = {
+            f"{task}/detectors": wandb.Table(
+                columns=cols,
+                data=[[d, *_row_stats(row, metrics)] for d, row in doc["summary"].items()],
+            )
+        }
+        by_size = [
+            [int(n), d, *_row_stats(row, metrics)]
+            for n, rows in doc.get("by_size", {}).items()
+            for d, row in rows.items()
+        ]
+        logged[f"{task}/by_size"] = wandb.Table(columns=["n", *cols], data=by_size)
+        ablations = doc.get("ablations") or {}
+        if ablations:
+            names = _metric_names(ablations, ("aucpr", "aucpdt"))
+            logged[f"{task}/ablations"] = wandb.Table(
+                columns=["variant", *names],
+                data=[[v, *(_num(row.get(m)) for m in names)] for v, row in ablations.items()],
+            )
+        if result.get("scores"):
+            ts = load_scores(result["scores"][0]["path"])
+            suites = suite_recall(doc, ts)
+            for row in suites:
+                values[f"{task}/suites/{row['suite']}/failures"] = row["failures"]
+                for det in doc["summary"]:
+                    values[f"{task}/suites/{row['suite']}/{det}/recall"] = row[det]
+            suite_cols = ["suite", "episodes", "failures", "success_rate", *doc["summary"]]
+            logged[f"{task}/suite_recall"] = wandb.Table(
+                columns=suite_cols, data=[[row[c] for c in suite_cols] for row in suites]
+            )
             pr_rows, pdt_rows = [], []
-            for det, s in curves.items():
+            for det, s in _curves(ts).items():
                 pr = pr_curve(s, ts.failed)
                 pr_rows += [
                     [det, float(x), float(y)] for x, y in zip(pr.recall, pr.precision, strict=True)
@@ -82,34 +623,126 @@ def log_to_wandb(
                 pdt_rows += [
                     [det, float(x), float(y)] for x, y in zip(pdt.precision, pdt.pdt, strict=True)
                 ]
-            pr_table = wandb.Table(data=pr_rows, columns=["detector", "recall", "precision"])
-            pdt_table = wandb.Table(data=pdt_rows, columns=["detector", "precision", "pdt"])
-            run.log(
-                {
-                    f"{task}/pr_curve": wandb.plot.line(
-                        pr_table, "recall", "precision", stroke="detector", title=f"{task} PR"
-                    ),
-                    f"{task}/pdt_curve": wandb.plot.line(
-                        pdt_table, "precision", "pdt", stroke="detector", title=f"{task} PDT"
-                    ),
-                }
+            pr_t = wandb.Table(data=pr_rows, columns=["detector", "recall", "precision"])
+            pdt_t = wandb.Table(data=pdt_rows, columns=["detector", "precision", "pdt"])
+            logged[f"{task}/pr_curve"] = wandb.plot.line(
+                pr_t, "recall", "precision", stroke="detector", title=f"{task}: PR (seed 0)"
             )
-            art = wandb.Artifact(f"{task}-detectors", type="detector")
-            art.add_file(r["llmd"]["seed0"]["path"], name="llmd_stats.safetensors")
-            art.add_file(r["thresholds"]["path"], name="thresholds.json")
-            run.log_artifact(art)
-        images = {
-            f"figures/{p.stem}": wandb.Image(str(p))
-            for p in sorted((Path(report["markdown"]).parent / "figures").glob("*.png"))
-        }
-        run.log({"results": main, **images})
-        rep = wandb.Artifact("report", type="report")
+            logged[f"{task}/pdt_curve"] = wandb.plot.line(
+                pdt_t, "precision", "pdt", stroke="detector", title=f"{task}: PDT (seed 0)"
+            )
+        self.run.summary.update(values)
+        self.run.log(logged)
+        if self.kind == "pipeline":
+            self._log_detector_artifacts(task, result)
+
+    def _log_detector_artifacts(self, task: str, result: Mapping[str, Any]) -> None:
+        wandb = self._wandb
+        meta = {"task": task, "checkpoint": self._uses.get(task)}
+        llmd = result.get("llmd") or {}
+        if llmd:
+            art = wandb.Artifact(
+                f"{_artifact_name(task)}-llmd",
+                type="llmd-statistics",
+                metadata={**meta, "fits": sorted(llmd)},
+            )
+            for name, r in sorted(llmd.items()):
+                art.add_file(r["path"], name=f"llmd_stats_{name}.safetensors")
+            key = (llmd.get("seed0") or {}).get("key")
+            self.run.log_artifact(art, aliases=["latest", *([f"key-{key}"] if key else [])])
+        thresholds = result.get("thresholds")
+        if thresholds:
+            art = wandb.Artifact(
+                f"{_artifact_name(task)}-thresholds",
+                type="thresholds",
+                metadata={**meta, "num_calibration": thresholds.get("num_calibration")},
+            )
+            art.add_file(thresholds["path"], name="thresholds.json")
+            key = thresholds.get("key")
+            self.run.log_artifact(art, aliases=["latest", *([f"key-{key}"] if key else [])])
+
+    # the report
+
+    def log_report(self, report: Mapping[str, str | Path]) -> None:
+        """Logs the results table, the report's figures and the ``report-<label>`` artifact.
+
+        The artifact's metadata lists the checkpoint artifacts it was made from (``uses``).
+        """
+        wandb = self._wandb
+        figures = sorted((Path(report["markdown"]).parent / "figures").glob("*.png"))
+        cols = ["task", "detector", *(f"{m}{s}" for m in METRICS for s in ("", "_ci"))]
+        rows = [
+            [doc["task"], d, *_row_stats(row, METRICS)]
+            for doc in self._docs
+            for d, row in doc["summary"].items()
+        ]
+        self.run.log(
+            {
+                "results": wandb.Table(columns=cols, data=rows),
+                **{f"figures/{p.stem}": wandb.Image(str(p)) for p in figures},
+            }
+        )
+        uses = sorted(set(self._uses.values()))
+        art = wandb.Artifact(
+            f"report-{_artifact_name(self.labels.label)}",
+            type="report",
+            metadata={"tasks": [d["task"] for d in self._docs], "uses": uses},
+        )
         for key in ("markdown", "html", "metrics"):
-            rep.add_file(str(report[key]))
-        run.log_artifact(rep)
-        run_path = Path(run.dir).parent
-    finally:
-        run.finish()
-    if mode == "offline":
-        return f"wandb sync {run_path}"
-    return None
+            art.add_file(str(report[key]))
+        for p in figures:
+            art.add_file(str(p), name=f"figures/{p.name}")
+        self.run.log_artifact(art)
+
+    def finish(self, exit_code: int = 0) -> str | None:
+        """Finishes the run; returns the ``wandb sync`` command when offline.
+
+        An offline pipeline run in which no stage ran (everything was cached) holds nothing
+        new: its folder is removed.
+        """
+        folder = Path(self.run.dir).parent
+        if self._stages:
+            cols = ["task", "stage", "event", "seconds"]
+            self.run.log({"stages": self._wandb.Table(columns=cols, data=self._stages)})
+        self.run.finish(exit_code=exit_code)
+        if self.kind == "pipeline" and not self.ran_any and not exit_code:
+            if self.mode == "offline":
+                shutil.rmtree(folder, ignore_errors=True)
+                logger.info("W&B: every stage was cached; the run was not kept")
+        return sync_command(self.run_dir) if self.mode == "offline" else None
+
+
+def _points(det: str, xs: Any, ys: Any) -> list[list[Any]]:
+    return [[det, float(x), float(y)] for x, y in zip(xs, ys, strict=True)]
+
+
+def _row_stats(row: Mapping[str, Any], metrics: Sequence[str]) -> list[float | None]:
+    out: list[float | None] = []
+    for m in metrics:
+        stat = row.get(m) or {}
+        out += [_num(stat.get("mean")), _num(stat.get("half_width"))]
+    return out
+
+
+def log_report_run(
+    run_dir: str | Path,
+    config: Mapping[str, Any],
+    runs: Sequence[Mapping[str, Any]],
+    report: Mapping[str, str | Path],
+    mode: str = "offline",
+) -> str | None:
+    """Logs a rebuilt report (``vlafail report``) as a ``report-<label>`` run of the group.
+
+    Returns:
+        The ``wandb sync`` command when offline, else None.
+    """
+    wb = WandbRun(run_dir, config, [r["task"] for r in runs], "report", mode)
+    try:
+        for r in runs:
+            wb.use_checkpoint(r["task"], r.get("train") or {})
+            wb.log_task(r)
+        wb.log_report(report)
+    except BaseException:
+        wb.finish(exit_code=1)
+        raise
+    return wb.finish()

@@ -96,6 +96,12 @@ class TrainConfig:
     wandb: bool = True
     """Log to Weights & Biases (offline unless wandb_mode="online")."""
     wandb_mode: str = "offline"
+    wandb_group: str | None = None
+    """W&B run group (the pipeline: its run folder, resolved)."""
+    wandb_name: str | None = None
+    """W&B run name (default: train-<task>)."""
+    wandb_tags: tuple[str, ...] = ()
+    """W&B run tags."""
     arch: PolicyArch = field(default_factory=PolicyArch)
     threads: int = 0
     """torch threads (0: leave torch's default)."""
@@ -128,28 +134,72 @@ def _lr_at(step: int, cfg: TrainConfig) -> float:
 
 
 def _make_loggers(cfg: TrainConfig) -> list[Any]:
+    """TorchRL loggers: CSV always; W&B (group, name, tags from ``cfg``) unless disabled."""
+    import os
+
     from torchrl.record.loggers.csv import CSVLogger
 
     loggers: list[Any] = [CSVLogger(exp_name="train", log_dir=str(cfg.out / "logs"))]
     if cfg.wandb and cfg.wandb_mode != "disabled":
+        import wandb
         from torchrl.record.loggers.wandb import WandbLogger
 
-        loggers.append(
-            WandbLogger(
-                exp_name=f"train-{cfg.task}",
-                save_dir=str(cfg.out),
-                project="vlafail-rl",
-                offline=cfg.wandb_mode == "offline",
-                config=json.loads(json.dumps(asdict(cfg), default=str)),
+        mode = os.environ.get("WANDB_MODE")
+        try:
+            loggers.append(
+                WandbLogger(
+                    exp_name=cfg.wandb_name or f"train-{cfg.task}",
+                    save_dir=str(cfg.out),
+                    project="vlafail-rl",
+                    offline=cfg.wandb_mode == "offline",
+                    config=json.loads(json.dumps(asdict(cfg), default=str)),
+                    group=cfg.wandb_group,
+                    tags=list(cfg.wandb_tags) or None,
+                    job_type="train",
+                    mode=cfg.wandb_mode,
+                    # a run of its own beside the pipeline's, not the pipeline's run returned
+                    reinit="create_new",
+                    settings=wandb.Settings(silent=True),
+                )
             )
-        )
+        finally:  # WandbLogger(offline=True) sets WANDB_MODE for the whole process
+            if mode is None:
+                os.environ.pop("WANDB_MODE", None)
+            else:
+                os.environ["WANDB_MODE"] = mode
     return loggers
 
 
 def _log(loggers: list[Any], values: dict[str, float], step: int) -> None:
+    """Logs ``values`` at ``step``: one row per call (one W&B history step)."""
     for lg in loggers:
-        for k, v in values.items():
-            lg.log_scalar(k, v, step=step)
+        if hasattr(lg, "log_metrics"):
+            lg.log_metrics(values, step=step)
+        else:  # older TorchRL
+            for k, v in values.items():
+                lg.log_scalar(k, v, step=step)
+
+
+def _finish_loggers(loggers: list[Any], cfg: TrainConfig, summary: dict[str, Any]) -> None:
+    """Closes the W&B run, after logging the summary and the checkpoint artifact.
+
+    The artifact is ``<task>-checkpoint`` with alias ``fp-<fingerprint>``, which the
+    pipeline's runs reference (see :mod:`vlafail_rl.report.dashboard`).
+    """
+    from torchrl.record.loggers.wandb import WandbLogger
+
+    for lg in loggers:
+        if not isinstance(lg, WandbLogger):
+            continue
+        from vlafail_rl.report.dashboard import checkpoint_alias, checkpoint_artifact
+
+        run = lg.experiment
+        keys = ("id_success", "train_seconds", "first_loss", "last_loss", "fingerprint")
+        run.summary.update({k: summary[k] for k in keys})
+        meta = {k: v for k, v in summary.items() if k not in ("checkpoint", "data")}
+        art = checkpoint_artifact(cfg.task, summary["checkpoint"], summary["fingerprint"], meta)
+        run.log_artifact(art, aliases=["latest", checkpoint_alias(summary["fingerprint"])])
+        run.finish()
 
 
 def _data_image_size(data: Any, doc: dict) -> int:
@@ -266,7 +316,5 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         "last_loss": history[-1]["train/loss"],
     }
     atomic_write_text(cfg.out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    for lg in loggers:
-        if hasattr(lg, "experiment") and hasattr(lg.experiment, "finish"):
-            lg.experiment.finish()
+    _finish_loggers(loggers, cfg, summary)
     return summary
