@@ -7,7 +7,7 @@
   and command; a second writer fails with an error naming them. A lock left by a process that
   no longer runs on this host is taken over with a warning.
 - :func:`read_json`, :func:`check_output_dir`, :func:`check_output_file`: errors that name the
-  file and say what was expected, instead of tracebacks.
+  file and say what was expected, instead of tracebacks; :func:`json_dumps`: strict JSON.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ __all__ = [
     "atomic_write_text",
     "check_output_dir",
     "check_output_file",
+    "json_dumps",
     "read_json",
     "temp_path",
 ]
@@ -100,6 +101,28 @@ def read_json(path: str | Path, what: str = "JSON file") -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise ValueError(f"{what} {path} must hold a JSON object, got {type(doc).__name__}")
     return doc
+
+
+def _strict(value: Any) -> Any:
+    import math
+
+    if isinstance(value, float) and not math.isfinite(value):
+        return None  # strict JSON has no NaN/inf; null marks "undefined" or "infinite"
+    if isinstance(value, dict):
+        return {str(k): _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
+def json_dumps(value: Any) -> str:
+    """Strict, indented JSON (NaN and inf become null; other objects by their ``str``).
+
+    Example:
+        >>> json_dumps({"x": float("nan"), "y": [1, 2.5]}).split()
+        ['{', '"x":', 'null,', '"y":', '[', '1,', '2.5', ']', '}']
+    """
+    return json.dumps(_strict(value), indent=2, allow_nan=False, default=str)
 
 
 def check_output_dir(path: str | Path, arg: str = "output folder") -> Path:

@@ -33,6 +33,7 @@ __all__ = [
     "detector_names",
     "detectors",
     "fail_members",
+    "fail_scores",
     "get_detector",
     "register_detector",
     "title",
@@ -148,6 +149,21 @@ def detector_names(kind: Kind | Iterable[Kind] | None = None) -> list[str]:
 def fail_members() -> tuple[str, ...]:
     """The detectors FAIL combines, in table order (``("acc", "llmd")`` by default)."""
     return tuple(d.name for d in detectors() if d.fail_member)
+
+
+def fail_scores(scores: dict[str, Any]) -> list[Any]:
+    """FAIL's threshold-free score: the rank fusion of its members' per-episode scores.
+
+    Raises:
+        ValueError: naming the members without scores.
+    """
+    from vlafail_rl.detectors.fusion import rank_fusion
+
+    members = fail_members()
+    missing = [m for m in members if m not in scores]
+    if missing:
+        raise ValueError(f"scores lack FAIL's members {missing} (have {sorted(scores)})")
+    return rank_fusion(*(scores[m] for m in members))
 
 
 def title(name: str) -> str:

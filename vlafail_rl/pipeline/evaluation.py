@@ -15,33 +15,20 @@ from typing import Any
 
 import numpy as np
 
+from vlafail_rl._io import atomic_write_text, json_dumps
 from vlafail_rl.calibration import calibrate
-from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.detectors import detectors, fail_members, rank_fusion
+from vlafail_rl.detectors import detectors, fail_members, fail_scores
 from vlafail_rl.metrics.confidence import seed_confidence_interval
 from vlafail_rl.metrics.summary import evaluate_detectors
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 
-__all__ = ["aggregate_seeds", "evaluate_scores", "evaluate_stage", "fused_scores"]
+__all__ = ["aggregate_seeds", "evaluate_scores", "evaluate_stage"]
 
 
 def _main_detectors(available: Sequence[str]) -> list[str]:
     """The registered, scored detectors present in ``available``, in table order."""
     return [d.name for d in detectors(("live", "replay")) if d.name in available]
-
-
-def fused_scores(scores: dict[str, list[np.ndarray]]) -> list[np.ndarray]:
-    """FAIL's threshold-free score: the rank fusion of its registered members' scores.
-
-    Raises:
-        ValueError: naming the members without scores.
-    """
-    members = fail_members()
-    missing = [m for m in members if m not in scores]
-    if missing:
-        raise ValueError(f"scores lack FAIL's members {missing} (have {sorted(scores)})")
-    return rank_fusion(*(scores[m] for m in members))
 
 
 def evaluate_scores(
@@ -58,7 +45,7 @@ def evaluate_scores(
         "thresholds": {n: {detector: tau}}, "num_calibration": {n: used}, "ablations": rows}``.
     """
     main = _main_detectors(list(test))
-    fused = fused_scores(test)
+    fused = fail_scores(test)
     n_good = len(calibration[fail_members()[0]])
     by_size: dict[str, Any] = {}
     thresholds: dict[str, Any] = {}
@@ -112,7 +99,7 @@ def evaluate_stage(
     cfg: PipelineConfig, task: str, scores: list[dict[str, Any]], cache: StageCache
 ) -> dict[str, Any]:
     """Cached: evaluates every seed's scores and writes ``metrics.json``."""
-    from vlafail_rl.pipeline.stages import load_scores
+    from vlafail_rl.data.scores import load_scores
 
     inputs = {
         "scores": [s["key"] for s in scores],
@@ -160,7 +147,7 @@ def evaluate_stage(
             "seeds": seeds,
         }
         path = d / "metrics.json"
-        path.write_text(json_dumps(doc) + "\n")
+        atomic_write_text(path, json_dumps(doc) + "\n")
         return {"path": str(path)}
 
     return cache.run("evaluate", inputs, make)

@@ -67,15 +67,14 @@ def _cpu_count() -> int:
 def _task_figures(
     run: Mapping[str, Any], doc: Mapping[str, Any], fig_dir: Path
 ) -> list[tuple[str, Path]]:
-    from vlafail_rl.detectors import detector_names
-    from vlafail_rl.pipeline.evaluation import fused_scores
-    from vlafail_rl.pipeline.stages import load_scores
+    from vlafail_rl.data.scores import load_scores
+    from vlafail_rl.detectors import detector_names, fail_scores
 
     task = doc["task"]
     ts = load_scores(run["scores"][0]["path"])
     names = [d for d in detector_names(("live", "replay")) if d in ts.test]
     curves = {d: ts.test[d] for d in names}
-    curves["fail"] = fused_scores(ts.test)
+    curves["fail"] = fail_scores(ts.test)
     n_main = str(max(int(n) for n in doc["thresholds"]))
     # JSON stores an infinite threshold (too few calibration episodes) as null.
     taus = {k: math.inf if v is None else float(v) for k, v in doc["thresholds"][n_main].items()}
