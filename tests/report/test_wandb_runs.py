@@ -240,7 +240,7 @@ def _brute_recall(scores, failed, tau) -> float:
 
 def test_tables_per_suite_recall_ablations_and_curves(pipeline):
     cfg, result, _ = pipeline
-    from vlafail_rl.pipeline.stages import load_scores
+    from vlafail_rl.data.scores import load_scores
 
     (pipe,) = _runs(cfg, "pipeline")
     doc = json.loads(Path(result["runs"][0]["metrics"]["path"]).read_text())
@@ -393,3 +393,87 @@ def test_a_corrupt_run_file_is_refused_naming_it(pipeline, tmp_path):
     bad.write_bytes(b"not a run")
     with pytest.raises(ValueError, match="not a W&B run file"):
         read_offline_run(bad)
+
+
+def _script():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[2] / "scripts" / "wandb_dashboard.py"
+    spec = importlib.util.spec_from_file_location("wandb_dashboard", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their module's annotations
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_dashboard_definition_names_only_logged_keys(pipeline, tmp_path):
+    cfg, _, _ = pipeline
+    out = tmp_path / "dashboard.json"
+    spec = _script().main([str(cfg.run_dir), "--out", str(out)])
+    assert json.loads(out.read_text()) == spec
+    assert spec["group"] == str(cfg.run_dir.resolve()) and spec["project"] == "vlafail-rl"
+    (section,) = spec["sections"]
+    assert section["task"] == TASK and section["detectors"] == DETECTORS
+    (pipe,) = _runs(cfg, "pipeline")
+    bars = [p for p in section["panels"] if p["kind"] == "bar"]
+    assert [p["metrics"] for p in bars] == [
+        [f"{TASK}/{d}/{m}/mean" for d in DETECTORS] for m in ("aucpdt", "aucpr")
+    ]
+    assert all(k in pipe.summary for p in bars for k in p["metrics"])
+    lines = [p for p in section["panels"] if p["kind"] == "line"]
+    assert [p["table"] for p in lines] == [f"{TASK}/pr_curve_table", f"{TASK}/pdt_curve_table"]
+    for p in lines:
+        cols, _ = pipe.table(p["table"])
+        assert {p["x"], p["y"], p["stroke"]} <= set(cols)
+    tables = [p["table"] for p in section["panels"] if p["kind"] == "table"]
+    assert tables == [f"{TASK}/suite_recall", f"{TASK}/detectors"]
+
+
+class _Call:
+    """Stands in for a wandb_workspaces class: records its arguments."""
+
+    def __init__(self, *args, **kwargs):
+        self.args, self.kwargs = args, kwargs
+
+    def __eq__(self, other):  # expr.Metric(...) == value: a filter
+        return ("==", self.args[0], other)
+
+    __hash__ = None
+
+
+def test_the_report_builder_maps_each_panel_to_a_wandb_workspaces_panel(pipeline, monkeypatch):
+    import types
+
+    cfg, _, _ = pipeline
+    spec = _script().dashboard_spec(group_runs(cfg.run_dir))
+    names = ("Runset", "H1", "H2", "P", "PanelGrid", "BarPlot", "CustomChart", "Report")
+    wr = types.SimpleNamespace(**{n: type(n, (_Call,), {}) for n in names})
+    wr.WeavePanelSummaryTable = type("WeavePanelSummaryTable", (_Call,), {})
+    expr = types.SimpleNamespace(Metric=_Call)
+    root = types.ModuleType("wandb_workspaces")
+    reports = types.ModuleType("wandb_workspaces.reports")
+    root.reports, reports.v2, root.expr = reports, wr, expr
+    for name, mod in (
+        ("wandb_workspaces", root),
+        ("wandb_workspaces.reports", reports),
+        ("wandb_workspaces.reports.v2", wr),
+        ("wandb_workspaces.expr", expr),
+    ):
+        monkeypatch.setitem(sys.modules, name, mod)
+    report = _script().build_report(spec)
+    assert report.kwargs["project"] == "vlafail-rl" and report.kwargs["title"] == spec["title"]
+    h2, grid = report.kwargs["blocks"][2:4]
+    assert h2.args == (TASK,)
+    (runset,) = grid.kwargs["runsets"]
+    assert ("==", "Group", str(cfg.run_dir.resolve())) in runset.kwargs["filters"]
+    kinds = [type(p).__name__ for p in grid.kwargs["panels"]]
+    assert kinds == [
+        "BarPlot",
+        "BarPlot",
+        "CustomChart",
+        "CustomChart",
+        *["WeavePanelSummaryTable"] * 2,
+    ]
+    chart = grid.kwargs["panels"][2]
+    assert chart.kwargs["query"] == {"summaryTable": {"tableKey": f"{TASK}/pr_curve_table"}}
+    assert chart.kwargs["chart_name"] == "wandb/line/v0"

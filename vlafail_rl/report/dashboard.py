@@ -205,9 +205,10 @@ def suite_recall(doc: Mapping[str, Any], scores: Any) -> list[dict[str, Any]]:
 
     Recall is the share of the suite's failed episodes on which the detector alarms at the
     main calibrated threshold (the largest calibration size), on the seed-0 scores
-    (``scores``: a :class:`~vlafail_rl.pipeline.stages.TaskScores`); FAIL alarms when LLMD or
-    ACC does. None where the suite has no failure or the detector no threshold.
+    (``scores``: a :class:`~vlafail_rl.data.scores.TaskScores`); FAIL alarms when one of its
+    members (LLMD, ACC) does. None where the suite has no failure or the detector no threshold.
     """
+    from vlafail_rl.detectors import fail_members
     from vlafail_rl.metrics.summary import fail_alarm_indicator
     from vlafail_rl.metrics.thresholded import threshold_metrics
 
@@ -224,7 +225,7 @@ def suite_recall(doc: Mapping[str, Any], scores: Any) -> list[dict[str, Any]]:
             "success_rate": 1.0 - float(failed.mean()) if idx else None,
         }
         for det in doc["summary"]:
-            members = ("llmd", "acc") if det == "fail" else (det,)
+            members = fail_members() if det == "fail" else (det,)
             if (
                 not idx
                 or not failed.any()
@@ -243,11 +244,11 @@ def suite_recall(doc: Mapping[str, Any], scores: Any) -> list[dict[str, Any]]:
 
 
 def _curves(scores: Any) -> dict[str, Any]:
-    from vlafail_rl.detectors import rank_fusion
+    """Per-episode scores of every detector with scores, and FAIL's fused score."""
+    from vlafail_rl.detectors import detector_names, fail_scores
 
-    names = ("ace", "diff", "stac", "acc", "llmd")
-    curves = {d: scores.test[d] for d in names if d in scores.test}
-    curves["fail"] = rank_fusion(scores.test["llmd"], scores.test["acc"])
+    curves = {d: scores.test[d] for d in detector_names(("live", "replay")) if d in scores.test}
+    curves["fail"] = fail_scores(scores.test)
     return curves
 
 
@@ -571,9 +572,9 @@ class WandbRun:
             result: the task's stage results as :func:`~vlafail_rl.pipeline.stages.run_task`
                 returns them (``metrics``, ``scores``, ``train``, ``llmd``, ``thresholds``).
         """
+        from vlafail_rl.data.scores import load_scores
         from vlafail_rl.metrics.pdt import pdt_curve
         from vlafail_rl.metrics.pr import pr_curve
-        from vlafail_rl.pipeline.stages import load_scores
 
         wandb = self._wandb
         doc = json.loads(Path(result["metrics"]["path"]).read_text())
