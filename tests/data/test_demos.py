@@ -94,3 +94,19 @@ def test_interrupted_generation_resumes_without_loss_or_duplicates(tmp_path):
     _, doc = load_dataset(out)
     assert doc["num_episodes"] == 6 and len(set(doc["seeds"])) == 6
     assert not list(episodes.glob("*.tmp"))
+
+
+def test_demo_after_a_grasping_demo_starts_from_a_fresh_reset_observation():
+    """A worker's second demo must not carry the first demo's contacts into its first
+    observation (PickCube's is-grasped entry read 1.0 there before the fix)."""
+    from vlafail_rl.data.demos import _DemoMaker
+
+    maker = _DemoMaker("PickCube", None, None, "id", "state", 0)
+    demos = [d for d in (maker.make(seed) for seed in range(4)) if d["ok"]][:2]
+    assert len(demos) == 2
+    first, second = demos
+    assert first["tensors"]["obs"][-1, 18] == 1.0  # the first demo ends grasping the cube
+    env = ManiSkillEnv("PickCube")
+    fresh = env.reset_with_seed(second["seed"])["observation"]
+    env.close()
+    assert torch.equal(second["tensors"]["obs"][0], fresh)

@@ -116,7 +116,12 @@ def test_acc_ablation_variants_follow_the_definition():
         )
 
 
-_META = {"fingerprint": "ckpt-fp", "llmd_stats": "stats-fp", "acc": json.dumps({"ema": 0.9})}
+_META = {
+    "suite": "id",
+    "fingerprint": "ckpt-fp",
+    "llmd_stats": "stats-fp",
+    "acc": json.dumps({"ema": 0.9}),
+}
 
 
 def _fake_calibration(monkeypatch, successes: int, failures: int) -> list:

@@ -248,8 +248,11 @@ class _DemoMaker:
         joint_actions = self.solve(seed)
         if joint_actions is None:
             return {"seed": seed, "ok": False, "reason": "motion planning failed"}
-        self.ori_env.reset(seed=seed)
-        self.env.reset(seed=seed)
+        from vlafail_rl.envs.maniskill import reset_with_fresh_contacts
+
+        # the first observation must not carry the previous demo's contacts (is_grasped)
+        reset_with_fresh_contacts(self.ori_env, seed=seed)
+        reset_with_fresh_contacts(self.env, seed=seed)
         from_pd_joint_pos(
             self.control_mode, [a.numpy() for a in joint_actions], self.ori_env, self.env
         )

@@ -32,12 +32,43 @@ from torchrl.envs import EnvBase
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
 from vlafail_rl.envs.registry import get_suite, get_task, register_tasks
 
-__all__ = ["ManiSkillEnv"]
+__all__ = ["ManiSkillEnv", "reset_with_fresh_contacts"]
 
 logger = logging.getLogger(__name__)
 
 _SIM_BACKENDS = ("physx_cpu", "physx_cuda")
 _OBS_MODES = ("state", "rgb")
+
+
+def reset_with_fresh_contacts(
+    env: Any, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """``env.reset(seed, options)`` whose observation does not depend on the episode before.
+
+    SAPIEN's CPU PhysX system reports the contacts of its last ``step()``, and a reset only
+    sets poses: ManiSkill's contact-based quantities (``is_grasped`` in PickCube's
+    observation, StackCube's success) at reset would come from the previous episode's last
+    step (a fresh env, never stepped, reports none). On the CPU backend this takes one physics
+    step from the new configuration, which recomputes the contacts, and repeats the seeded
+    reset, which puts every pose, velocity and controller target back exactly; later steps are
+    bit for bit what they are without it (a state restore through ``set_state_dict`` is not:
+    it perturbs the next steps by ~1e-6). A reset that reconfigured the scene (a new PhysX
+    scene, without contacts) and the GPU backend (where one step would advance every batched
+    env) are left as they are. ``env`` is a ManiSkill env or a wrapper of one.
+
+    Returns:
+        ``(observation, info)`` of the reset.
+    """
+    raw, info = env.reset(seed=seed, options=options or {})
+    base = env.unwrapped
+    if getattr(base, "backend", None) is not None and base.backend.sim_backend != "physx_cpu":
+        return raw, info
+    if info.get("reconfigure", False):
+        return raw, info
+    base.scene.px.step()
+    if base.reconfiguration_freq != 0:  # the repeat must not count towards reconfiguration
+        base._reconfig_counter += 1
+    return env.reset(seed=seed, options=options or {})
 
 
 def _episode_seed(base: int, env: int, count: int) -> int:
@@ -298,35 +329,13 @@ class ManiSkillEnv(EnvBase):
         )
         if isinstance(seed_arg, int):
             seeds[:] = seed_arg
-        raw, reset_info = self._env.reset(seed=seed_arg, options=options)
-        if self.sim_backend == "physx_cpu" and not reset_info.get("reconfigure", False):
-            raw = self._reset_with_fresh_contacts(seed_arg, options)
+        raw, _ = reset_with_fresh_contacts(self._env, seed=seed_arg, options=options)
         self._noise_gen.manual_seed(int(seeds[0]) ^ 0x5EED)
         self._latency_fill[idx.to(self._latency_fill.device)] = True
         self._last_seed[idx] = seeds
         obs = self._convert_obs(raw)
         info = self._env.get_info()
         return self._pack(obs, info["success"], reward=None, reset=True)
-
-    def _reset_with_fresh_contacts(self, seed: int | list[int], options: dict[str, Any]) -> Any:
-        """Repeats a CPU reset after one physics step, so that contacts belong to the new episode.
-
-        SAPIEN's CPU PhysX system reports the contacts of its last ``step()``, and a reset only
-        sets poses: ManiSkill's contact-based quantities (``is_grasped`` in PickCube's
-        observation, StackCube's success) at reset would come from the previous episode's last
-        step (a fresh env, never stepped, reports none). One physics step from the new
-        configuration recomputes the contacts; the repeated seeded reset then puts every pose,
-        velocity and controller target back exactly, and leaves the simulator's later steps as
-        they are without this step (a state restore through ``set_state_dict`` does not: it
-        perturbs the next steps by ~1e-6). A reset that reconfigured the scene (a new PhysX
-        scene, without contacts) needs none of this.
-        """
-        env = self._env
-        env.scene.px.step()
-        if env.reconfiguration_freq != 0:  # the repeat must not count towards reconfiguration
-            env._reconfig_counter += 1
-        raw, _ = env.reset(seed=seed, options=options)
-        return raw
 
     def _pack(
         self,

@@ -13,21 +13,18 @@ identical across seeds.
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
-from vlafail_rl._io import atomic_write, read_json
+from vlafail_rl._io import read_json
 from vlafail_rl.pipeline.cache import StageCache, file_digest
 from vlafail_rl.pipeline.config import PipelineConfig
 
-__all__ = ["TaskScores", "load_scores", "run_task"]
+__all__ = ["run_task"]
 
 logger = logging.getLogger(__name__)
 
@@ -236,10 +233,8 @@ def _thresholds_stage(
             threshold at ``cfg.alpha`` (FAIL would never alarm), giving how many were found
             and how many are needed.
     """
-    from dataclasses import replace
-
-    from vlafail_rl.calibration import calibrate, min_calibration_size
-    from vlafail_rl.data.rollouts import threshold_binding
+    from vlafail_rl.calibration import min_calibration_size
+    from vlafail_rl.data.rollouts import calibrate_rollouts
 
     inputs = {"calibration": calib["key"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
 
@@ -258,36 +253,12 @@ def _thresholds_stage(
                 f"alpha={cfg.alpha} need at least {need}: {why}. Raise calibration_rollouts "
                 "(or alpha)"
             )
-        scores = {k: [e.steps[k].reshape(-1) for e in good] for k in ("llmd", "acc")}
-        # bound to the checkpoint, LLMD statistics and ACC settings that scored them
-        ts = replace(calibrate(scores, cfg.alpha), bound_to=threshold_binding(good[0].meta))
+        # every live detector, bound to the checkpoint, LLMD statistics and ACC settings
+        ts = calibrate_rollouts(good, cfg.alpha, source=calib["path"])
         path = ts.save(d / "thresholds.json")
         return {"path": str(path), "num_calibration": len(good)}
 
     return cache.run("thresholds", inputs, make)
-
-
-class TaskScores:
-    """Per-step scores of every detector on a task's calibration and test episodes.
-
-    Attributes:
-        calibration: detector -> per-episode score arrays of the successful calibration
-            episodes (in collection order).
-        test: detector -> per-episode score arrays of the test episodes.
-        failed: per test episode, whether it failed.
-        test_meta: per test episode, ``{"suite", "index", "seed", "success"}``.
-    """
-
-    def __init__(
-        self,
-        calibration: dict[str, list[np.ndarray]],
-        test: dict[str, list[np.ndarray]],
-        test_meta: list[dict[str, Any]],
-    ) -> None:
-        self.calibration = calibration
-        self.test = test
-        self.test_meta = test_meta
-        self.failed = np.array([not m["success"] for m in test_meta], dtype=bool)
 
 
 def _acc_variants(cfg: PipelineConfig, chunk_ee_pos: torch.Tensor, executed: int) -> dict:
@@ -315,7 +286,8 @@ def _scores_stage(
 ) -> dict[str, Any]:
     from vlafail_rl.data.replay import episode_batch, replay_scores
     from vlafail_rl.data.rollouts import load_rollouts
-    from vlafail_rl.detectors import LLMDStatistics, ace_cell_size
+    from vlafail_rl.data.scores import save_scores
+    from vlafail_rl.detectors import LLMDStatistics, ace_cell_size, detector_names
     from vlafail_rl.policies import load_chunked_policy, noise_from_seed
 
     inputs = {
@@ -351,15 +323,15 @@ def _scores_stage(
                 [e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in calib_eps]
             )
             cell = ace_cell_size(chunks, cfg.ace_alpha)
-        tensors: dict[str, torch.Tensor] = {}
+        per_episode: list[dict[str, torch.Tensor]] = []
         meta: list[dict[str, Any]] = []
         r = policy.executed
+        live = detector_names("live")
         for k, (split, e) in enumerate(tqdm(splits, desc=f"scores seed {seed}", unit="ep")):
             batch = episode_batch(policy, e)
-            s: dict[str, torch.Tensor] = {"acc": e.steps["acc"].reshape(-1)}
-            if seed == 0:
-                s["llmd"] = e.steps["llmd"].reshape(-1)
-            else:
+            # the live detectors' stored scores (LLMD under seed k's a0* is replayed)
+            s = {d: e.steps[d].reshape(-1) for d in live if d in e.steps}
+            if seed:
                 with torch.no_grad():
                     s["llmd"] = stats.score(policy.llmd_features(batch, noise))
             if global_stats is not None:
@@ -371,8 +343,7 @@ def _scores_stage(
                     policy, e, tuple(cfg.baselines), cfg.samples, cell, 1_000_003 * seed + k
                 )
                 s.update({name: v.reshape(-1) for name, v in rs.items()})
-            for name, v in s.items():
-                tensors[f"{k}/{name}"] = v.detach().double().cpu().contiguous()
+            per_episode.append(s)
             meta.append(
                 {
                     "split": split,
@@ -382,33 +353,10 @@ def _scores_stage(
                     "success": bool(e.success),
                 }
             )
-        path = d / "scores.safetensors"
-        episodes = {"episodes": json.dumps(meta)}
-        atomic_write(path, lambda tmp: save_file(tensors, str(tmp), metadata=episodes))
+        path = save_scores(d / "scores.safetensors", per_episode, meta)
         return {"path": str(path), "episodes": len(meta)}
 
     return cache.run(f"scores-seed{seed}", inputs, make)
-
-
-def load_scores(path: str | Path) -> TaskScores:
-    """Reads a ``scores.safetensors`` file written by the scores stage (no code executed)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), framework="pt") as fh:
-        meta = json.loads((fh.metadata() or {})["episodes"])
-    tensors = load_file(str(path))
-    calibration: dict[str, list[np.ndarray]] = {}
-    test: dict[str, list[np.ndarray]] = {}
-    test_meta = []
-    for k, m in enumerate(meta):
-        target = calibration if m["split"] == "calibration" else test
-        prefix = f"{k}/"
-        for key, v in tensors.items():
-            if key.startswith(prefix):
-                target.setdefault(key[len(prefix) :], []).append(v.numpy())
-        if m["split"] == "test":
-            test_meta.append(m)
-    return TaskScores(calibration, test, test_meta)
 
 
 def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
