@@ -27,6 +27,14 @@ from vlafail_rl.policies.interface import (
     require,
     sample_chunks,
 )
+from vlafail_rl.policies.mlp_flow import (
+    MLPFlowConfig,
+    MLPFlowPolicy,
+    RangeNormalizer,
+    load_mlp_flow,
+    save_mlp_flow,
+    train_mlp_flow,
+)
 from vlafail_rl.policies.module import (
     FlowChunkedPolicy,
     FlowPolicyActor,
@@ -35,21 +43,28 @@ from vlafail_rl.policies.module import (
     resize_pixels,
 )
 from vlafail_rl.policies.normalizer import Normalizer
+from vlafail_rl.policies.tap import FeatureTap, FeatureTapError
 
 __all__ = [
     "ChunkedFlowPolicy",
     "ChunkedPolicy",
+    "FeatureTap",
+    "FeatureTapError",
     "FlowChunkedPolicy",
     "FlowPolicyActor",
     "FlowPolicyConfig",
+    "MLPFlowConfig",
+    "MLPFlowPolicy",
     "MissingCapabilityError",
     "NoiseMode",
     "Normalizer",
     "PolicyActor",
+    "RangeNormalizer",
     "as_chunked_policy",
     "checkpoint_fingerprint",
     "has_capability",
     "load_chunked_policy",
+    "load_mlp_flow",
     "load_policy",
     "noise_from_seed",
     "policy_batch",
@@ -57,5 +72,7 @@ __all__ = [
     "require",
     "resize_pixels",
     "sample_chunks",
+    "save_mlp_flow",
     "save_policy",
+    "train_mlp_flow",
 ]

@@ -247,6 +247,7 @@ def _register_builtin() -> None:
     from vlafail_rl.policies.checkpoint import CHECKPOINT_FORMAT, load_flow_policy
 
     _FORMATS.setdefault(CHECKPOINT_FORMAT, load_flow_policy)
+    import vlafail_rl.policies.mlp_flow  # noqa: F401  (registers "vlafail-mlp-flow" on import)
 
 
 def load_chunked_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedPolicy, dict]:
