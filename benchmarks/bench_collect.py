@@ -87,7 +87,7 @@ def main() -> None:
     cell = ace_cell_size(torch.randn(1024, 4) * 0.3, 0.1)
 
     def make() -> ManiSkillEnv:
-        return ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0, horizon=10**6)
+        return ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0, episode_length=10**6)
 
     raw_actor = FlowPolicyActor(policy, noise="fixed", features=False)
     fail_actor = FlowPolicyActor(policy, noise="fixed", features=True)

@@ -52,7 +52,7 @@ def raw_rate() -> float:
 
 def wrapper_rate(chunked: bool) -> float:
     chunk = ChunkConfig(16, 8) if chunked else None
-    env = ManiSkillEnv(TASK, chunk=chunk, seed=0, horizon=10**6)
+    env = ManiSkillEnv(TASK, chunk=chunk, seed=0, episode_length=10**6)
     td = env.reset()
     n_queries = STEPS // 8 if chunked else STEPS
     acts = actions(n_queries * 16, 4).reshape(n_queries, 16, 4) if chunked else actions(STEPS, 4)
@@ -66,7 +66,7 @@ def wrapper_rate(chunked: bool) -> float:
 
 
 def parallel_rate(workers: int) -> float:
-    make = functools.partial(ManiSkillEnv, TASK, chunk=ChunkConfig(16, 8), horizon=10**6)
+    make = functools.partial(ManiSkillEnv, TASK, chunk=ChunkConfig(16, 8), episode_length=10**6)
     env = ParallelEnv(workers, make, num_sub_threads=1) if workers > 1 else make()
     env.set_seed(0)
     td = env.reset()

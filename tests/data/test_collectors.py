@@ -27,7 +27,7 @@ SCRIPT = textwrap.dedent(
 
     if __name__ == "__main__":
         make = functools.partial(
-            ManiSkillEnv, "PickCube", chunk=ChunkConfig(16, 8), horizon=16, seed=0
+            ManiSkillEnv, "PickCube", chunk=ChunkConfig(16, 8), episode_length=16, seed=0
         )
         net = torch.nn.Sequential(
             torch.nn.Linear(42, 64), torch.nn.Unflatten(-1, (16, 4)), torch.nn.Tanh()

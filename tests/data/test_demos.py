@@ -18,7 +18,7 @@ pytestmark = pytest.mark.slow
 
 
 def replay_succeeds(task: str, data, doc, i: int) -> bool:
-    env = ManiSkillEnv(task, control_mode=doc["control_mode"], horizon=doc["horizon"])
+    env = ManiSkillEnv(task, control_mode=doc["control_mode"], episode_length=doc["horizon"])
     td = env.reset_with_seed(int(data["seed"][i]))
     torch.testing.assert_close(td["observation"], data["obs"][i, 0])  # same initial state
     for t in range(doc["horizon"]):

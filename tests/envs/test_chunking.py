@@ -37,6 +37,10 @@ def test_errors():
     with pytest.raises(ValueError, match="ee_pos must have shape"):
         chunk_to_ee_positions(torch.zeros(2, 4, 4), torch.zeros(3), "pd_ee_delta_pos")
     with pytest.raises(ValueError, match=r"R=9.*H=8"):
-        ChunkConfig(horizon=8, executed=9)
+        ChunkConfig(chunk_length=8, executed=9)
+    with pytest.raises(ValueError, match=r"R=8\) must be smaller than the chunk length \(H=8"):
+        ChunkConfig(chunk_length=8, executed=8)  # R < H: consecutive chunks must overlap
     with pytest.raises(ValueError, match="positive int"):
-        ChunkConfig(horizon=0, executed=1)
+        ChunkConfig(chunk_length=0, executed=1)
+    with pytest.warns(DeprecationWarning, match="use chunk_length"):
+        assert ChunkConfig(16, 8).horizon == 16

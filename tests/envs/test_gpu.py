@@ -48,7 +48,7 @@ def test_partial_reset_by_index_touches_only_the_masked_envs():
 
 
 def test_fixed_horizon_and_chunk_outputs_on_gpu():
-    env = make(4, horizon=16)
+    env = make(4, episode_length=16)
     td = env.rollout(3, break_when_any_done=False)
     assert td["next", "chunk_ee_pos"].shape == (4, 3, 16, 3)
     assert td["next", "done"][:, 1].all() and not td["next", "done"][:, 0].any()

@@ -14,7 +14,7 @@ from vlafail_rl.envs import ChunkConfig, ManiSkillEnv, chunk_to_ee_positions, li
 
 pytestmark = pytest.mark.slow
 
-CHUNK = ChunkConfig(horizon=16, executed=8)
+CHUNK = ChunkConfig(chunk_length=16, executed=8)
 
 
 def zero_chunk_policy(td):
@@ -45,7 +45,7 @@ def test_single_env_passes_check_env_specs():
 
 
 def test_unchunked_env_passes_check_env_specs():
-    env = ManiSkillEnv("PushCube", seed=1, horizon=10)
+    env = ManiSkillEnv("PushCube", seed=1, episode_length=10)
     check_env_specs(env, seed=1)
     td = env.rollout(12, break_when_any_done=False)
     # Fixed horizon: done exactly at steps 10, never before (success never ends an episode).
@@ -164,7 +164,7 @@ def test_every_task_builds_and_lists_its_suites():
 
 
 def test_rgb_observations():
-    env = ManiSkillEnv("PickCube", obs_mode="rgb", render_backend="cpu", seed=0, horizon=4)
+    env = ManiSkillEnv("PickCube", obs_mode="rgb", render_backend="cpu", seed=0, episode_length=4)
     check_env_specs(env, seed=0)
     td = env.reset()
     assert td["pixels"].dtype == torch.uint8 and td["pixels"].shape[-1] == 3

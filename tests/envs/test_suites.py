@@ -97,7 +97,9 @@ def test_physical_ood_suites_remain_solvable(suite):
 
 
 def first_image(suite: str) -> torch.Tensor:
-    env = ManiSkillEnv("PickCube", suite, obs_mode="rgb", render_backend="cpu", seed=0, horizon=4)
+    env = ManiSkillEnv(
+        "PickCube", suite, obs_mode="rgb", render_backend="cpu", seed=0, episode_length=4
+    )
     pixels = env.reset()["pixels"].float()
     env.close()
     return pixels

@@ -18,7 +18,7 @@ from vlafail_rl.transforms import ACEScore, DiffScore, STACScore, baseline_gener
 
 pytestmark = pytest.mark.slow
 
-MAKE = functools.partial(ManiSkillEnv, "PickCube", chunk=ChunkConfig(16, 8), horizon=48)
+MAKE = functools.partial(ManiSkillEnv, "PickCube", chunk=ChunkConfig(16, 8), episode_length=48)
 SAMPLES = 4
 CELL = torch.tensor([0.05, 0.05, 0.05, 0.2])
 
@@ -92,7 +92,7 @@ def test_same_seed_same_scores_and_reset_reseeds(policy):
     actor = FlowPolicyActor(policy, noise="fixed", features=False)
     runs = []
     for _ in range(2):
-        env = TransformedEnv(MAKE(seed=3, horizon=16), baselines(policy))
+        env = TransformedEnv(MAKE(seed=3, episode_length=16), baselines(policy))
         runs.append(env.rollout(6, actor, break_when_any_done=False)["next"])  # 3 episodes
         env.close()
     for key in ("ace_score", "stac_score", "diff_score"):
@@ -101,7 +101,9 @@ def test_same_seed_same_scores_and_reset_reseeds(policy):
     assert stac[0] == 0 and stac[2] == 0 and stac[4] == 0  # no previous samples after a reset
     assert stac[1] > 0 and stac[3] > 0 and stac[5] > 0
     # another seed draws other samples
-    env = TransformedEnv(MAKE(seed=3, horizon=16), DiffScore(policy, samples=SAMPLES, seed=7))
+    env = TransformedEnv(
+        MAKE(seed=3, episode_length=16), DiffScore(policy, samples=SAMPLES, seed=7)
+    )
     other = env.rollout(2, actor)["next"]
     env.close()
     assert not torch.equal(other["diff_score"], runs[0]["diff_score"][:2])
@@ -119,7 +121,9 @@ def test_cumulative_stac_is_the_running_sum(policy):
 
 
 def test_partial_reset_clears_only_the_reset_env(policy):
-    env = TransformedEnv(SerialEnv(2, functools.partial(MAKE, horizon=48)), baselines(policy))
+    env = TransformedEnv(
+        SerialEnv(2, functools.partial(MAKE, episode_length=48)), baselines(policy)
+    )
     env.set_seed(0)
     actor = FlowPolicyActor(policy, features=False)
     td = env.reset()

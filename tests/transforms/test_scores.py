@@ -17,7 +17,7 @@ from vlafail_rl.transforms import ACCScore, FailureMonitor, LLMDScore
 
 pytestmark = pytest.mark.slow
 
-MAKE = functools.partial(ManiSkillEnv, "PickCube", chunk=ChunkConfig(16, 8), horizon=48)
+MAKE = functools.partial(ManiSkillEnv, "PickCube", chunk=ChunkConfig(16, 8), episode_length=48)
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_acc_and_monitor_pass_check_env_specs():
 
 
 def test_scores_reset_with_each_episode(policy, stats):
-    env = scored_env(MAKE(seed=2, horizon=16), stats)
+    env = scored_env(MAKE(seed=2, episode_length=16), stats)
     td = env.rollout(
         6, FlowPolicyActor(policy), break_when_any_done=False
     )  # 3 episodes of 2 queries
@@ -87,7 +87,9 @@ def test_scores_reset_with_each_episode(policy, stats):
 
 
 def test_partial_reset_clears_only_the_reset_env(policy, stats):
-    env = TransformedEnv(SerialEnv(2, functools.partial(MAKE, horizon=48)), ACCScore(executed=8))
+    env = TransformedEnv(
+        SerialEnv(2, functools.partial(MAKE, episode_length=48)), ACCScore(executed=8)
+    )
     env.set_seed(0)
     actor = FlowPolicyActor(policy, features=False)
     td = env.reset()
@@ -140,7 +142,7 @@ def test_bad_inputs(policy, stats):
         LLMDScore(stats, expected_fingerprint="other")
     with pytest.raises(ValueError, match=r"no threshold for \['stac'\]"):
         FailureMonitor(thresholds(), detectors=("llmd", "stac"))
-    plain = TransformedEnv(ManiSkillEnv("PickCube", seed=0, horizon=8), ACCScore(executed=8))
+    plain = TransformedEnv(ManiSkillEnv("PickCube", seed=0, episode_length=8), ACCScore(executed=8))
     with pytest.raises(ValueError, match="needs an env with chunk execution"):
         plain.rollout(1)
     plain.close()
@@ -177,7 +179,7 @@ def test_llmd_features_spec_takes_h_from_the_chunk_when_the_statistics_lack_it()
     env = TransformedEnv(MAKE(seed=0), LLMDScore(unknown))
     assert env.full_action_spec["llmd_features"].shape == (16, 8)
     env.close()
-    plain = TransformedEnv(ManiSkillEnv("PickCube", seed=0, horizon=8), LLMDScore(unknown))
+    plain = TransformedEnv(ManiSkillEnv("PickCube", seed=0, episode_length=8), LLMDScore(unknown))
     with pytest.raises(ValueError, match="cannot tell the number of feature tokens"):
         _ = plain.full_action_spec
     plain.close()

@@ -18,7 +18,7 @@ class Suites:
         tasks = [get_task(self.task)] if self.task else list(TASKS.values())
         lines = []
         for spec in tasks:
-            lines.append(f"{spec.name} (horizon {spec.horizon} steps, {spec.control_mode})")
+            lines.append(f"{spec.name} ({spec.episode_length}-step episodes, {spec.control_mode})")
             for name in list_suites(spec.name):
                 s = SUITES[name]
                 lines.append(f"  {name:<13} {s.family:<10} {s.description}")

@@ -197,7 +197,7 @@ class _DemoMaker:
 
     def __init__(
         self,
-        task: str,
+        task: str | TaskSpec,
         control_mode: str | None,
         horizon: int | None,
         suite: str = "id",
@@ -211,7 +211,7 @@ class _DemoMaker:
         # Physical suites only: sensing/actuation noise lives in ManiSkillEnv, not the task.
         task_kwargs = dict(get_suite(task, suite).task_kwargs)
         self.control_mode = control_mode or self.spec.control_mode
-        self.horizon = int(horizon or self.spec.horizon)
+        self.horizon = int(horizon or self.spec.episode_length)
         common = dict(
             sim_backend="physx_cpu", render_backend="none", max_episode_steps=10**9, **task_kwargs
         )
@@ -231,6 +231,11 @@ class _DemoMaker:
     def solve(self, seed: int) -> list[torch.Tensor] | None:
         from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
 
+        if self.spec.base_env_id not in MP_SOLUTIONS:
+            raise ValueError(
+                f"task {self.spec.name!r} ({self.spec.base_env_id}) has no ManiSkill motion "
+                f"planner to make demos with; planners exist for {', '.join(sorted(MP_SOLUTIONS))}"
+            )
         solve = MP_SOLUTIONS[self.spec.base_env_id]
         try:
             result = solve(self.plan_env, seed=seed, debug=False, vis=False)
@@ -310,7 +315,11 @@ _WORKER: _DemoMaker | None = None
 
 
 def _init_worker(
-    task: str, control_mode: str | None, horizon: int | None, obs_mode: str, image_size: int
+    task: str | TaskSpec,
+    control_mode: str | None,
+    horizon: int | None,
+    obs_mode: str,
+    image_size: int,
 ) -> None:
     global _WORKER
     torch.set_num_threads(1)
@@ -376,7 +385,7 @@ def generate_demos(cfg: DemoConfig, progress: bool = True) -> Path:
 def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
     spec = get_task(cfg.task)
     control_mode = cfg.control_mode or spec.control_mode
-    horizon = int(cfg.horizon or spec.horizon)
+    horizon = int(cfg.horizon or spec.episode_length)
     out = Path(cfg.out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     image_size = cfg.stored_image_size
@@ -416,7 +425,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
 
     if have < cfg.num:
         if cfg.workers == 1:
-            maker = _DemoMaker(spec.name, control_mode, horizon, "id", cfg.obs_mode, image_size)
+            maker = _DemoMaker(spec, control_mode, horizon, "id", cfg.obs_mode, image_size)
             for seed in seeds:
                 record(maker.make(seed))
                 if have >= cfg.num:
@@ -424,7 +433,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
         else:
             _run_parallel(
                 cfg,
-                (spec.name, control_mode, horizon, cfg.obs_mode, image_size),
+                (spec, control_mode, horizon, cfg.obs_mode, image_size),
                 seeds,
                 record,
                 lambda: have,
@@ -440,7 +449,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
 
 def _run_parallel(
     cfg: DemoConfig,
-    worker_args: tuple[str, str, int, str, int],
+    worker_args: tuple[Any, str | None, int, str, int],
     seeds: Iterable[int],
     record: Callable[[dict[str, Any]], None],
     have: Callable[[], int],

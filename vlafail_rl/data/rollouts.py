@@ -156,7 +156,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     c = cfg_dict
     env = ManiSkillEnv(
         c["task"], c["suite"], chunk=ChunkConfig(c["H"], c["R"]), seed_schedule=schedule
-    )
+    )  # task and suite travel as specs: workers need not know the user's registrations
     # The driver loads and checks the statistics and thresholds once and ships the objects,
     # so workers (Ray nodes included) need no shared file system and read no file.
     stats: LLMDStatistics = c["stats"]
@@ -308,7 +308,7 @@ def collection_meta(
         "checkpoint": str(cfg.ckpt),
         "fingerprint": ckpt_meta["fingerprint"],
         "noise": cfg.noise,
-        "horizon_queries": str(get_task(task).horizon // policy.executed),
+        "horizon_queries": str(get_task(task).episode_length // policy.executed),
         "base_seed": str(cfg.seed),
         "llmd_stats": stats.digest(),
         "acc": json.dumps(acc_settings(cfg, policy.chunk_length), sort_keys=True),
@@ -375,6 +375,7 @@ def _collect(
     from torchrl.collectors import Collector, MultiSyncCollector
 
     from vlafail_rl.detectors import detectors, fail_members
+    from vlafail_rl.envs import get_suite, get_task
     from vlafail_rl.policies import PolicyActor
 
     out = Path(cfg.out)
@@ -390,8 +391,8 @@ def _collect(
     assignment = [slots[k::w] for k in range(w)]
     seed_to_index = {episode_seed(cfg.seed, i): i for i in slots}
     env_cfg: dict[str, Any] = {
-        "task": store_meta["task"],
-        "suite": cfg.suite,
+        "task": get_task(store_meta["task"]),
+        "suite": get_suite(store_meta["task"], cfg.suite),
         "H": c.chunk_length,
         "R": c.executed,
         "stats": stats,

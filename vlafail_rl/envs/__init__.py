@@ -2,7 +2,8 @@
 
 - :class:`ManiSkillEnv`: one task and suite as a TorchRL ``EnvBase`` (CPU single env or
   GPU-batched), fixed-horizon episodes, optional receding-horizon chunk execution.
-- :func:`list_suites` / :func:`get_suite` / :func:`get_task`: the ID and OOD suites by name.
+- :func:`list_suites` / :func:`get_suite` / :func:`get_task`: the ID and OOD suites by name;
+  :func:`register_task` / :func:`register_suite` add your own.
 - :func:`chunk_to_ee_positions`: a chunk's predicted absolute end-effector positions.
 
 Importing this package registers nothing with gymnasium; building an env does.
@@ -11,7 +12,7 @@ Importing this package registers nothing with gymnasium; building an env does.
 from __future__ import annotations
 
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
-from vlafail_rl.envs.maniskill import ManiSkillEnv
+from vlafail_rl.envs.maniskill import ManiSkillEnv, reset_with_fresh_contacts
 from vlafail_rl.envs.registry import (
     SUITES,
     TASKS,
@@ -20,7 +21,11 @@ from vlafail_rl.envs.registry import (
     get_suite,
     get_task,
     list_suites,
+    register_suite,
+    register_task,
     register_tasks,
+    unregister_suite,
+    unregister_task,
 )
 
 __all__ = [
@@ -34,5 +39,10 @@ __all__ = [
     "get_suite",
     "get_task",
     "list_suites",
+    "register_suite",
+    "register_task",
     "register_tasks",
+    "reset_with_fresh_contacts",
+    "unregister_suite",
+    "unregister_task",
 ]

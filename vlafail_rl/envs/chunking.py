@@ -32,22 +32,47 @@ class ChunkConfig:
     """Receding-horizon execution: the policy predicts H actions, the first R are executed.
 
     Args:
-        horizon: H, actions per predicted chunk.
-        executed: R, actions executed before the next query (``1 <= R <= H``).
+        chunk_length: H, actions per predicted chunk.
+        executed: R, actions executed before the next query (``1 <= R < H``, so that
+            consecutive chunks overlap, as ACC needs).
+
+    Example:
+        >>> ChunkConfig(16, 8).overlap
+        8
+        >>> ChunkConfig(8, 8)  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: executed (R=8) must be smaller than the chunk length (H=8) ...
     """
 
-    horizon: int = 16
+    chunk_length: int = 16
     executed: int = 8
 
     def __post_init__(self) -> None:
-        for name in ("horizon", "executed"):
+        for name in ("chunk_length", "executed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if self.executed > self.horizon:
+        if self.executed >= self.chunk_length:
             raise ValueError(
-                f"executed (R={self.executed}) cannot exceed the chunk length (H={self.horizon})"
+                f"executed (R={self.executed}) must be smaller than the chunk length "
+                f"(H={self.chunk_length}) so that consecutive chunks overlap"
             )
+
+    @property
+    def overlap(self) -> int:
+        """H - R, the actions two consecutive chunks share."""
+        return self.chunk_length - self.executed
+
+    @property
+    def horizon(self) -> int:
+        """Deprecated name of :attr:`chunk_length` (it also meant the episode length)."""
+        import warnings
+
+        warnings.warn(
+            "ChunkConfig.horizon is deprecated; use chunk_length", DeprecationWarning, stacklevel=2
+        )
+        return self.chunk_length
 
 
 def chunk_to_ee_positions(

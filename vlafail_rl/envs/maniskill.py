@@ -30,7 +30,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
-from vlafail_rl.envs.registry import get_suite, get_task, register_tasks
+from vlafail_rl.envs.registry import SuiteSpec, TaskSpec, get_suite, get_task, register_tasks
 
 __all__ = ["ManiSkillEnv", "reset_with_fresh_contacts"]
 
@@ -89,8 +89,8 @@ class ManiSkillEnv(EnvBase):
         sim_backend: ``"physx_cpu"`` or ``"physx_cuda"``.
         obs_mode: ``"state"`` (flat vector) or ``"rgb"`` (camera images plus the state vector).
         control_mode: a ManiSkill control mode; defaults to the task's.
-        horizon: episode length in control steps; defaults to the task's; must be a multiple
-            of R with chunks.
+        episode_length: episode length T in control steps; defaults to the task's; must be a
+            multiple of R with chunks (``horizon`` is its deprecated name).
         seed: base seed; episode ``k`` of env ``i`` is reset with a seed derived from
             ``(seed, i, k)``, so identical seeds give identical rollouts. None (the default)
             draws a fresh base seed from OS entropy (logged at DEBUG, and in
@@ -116,15 +116,15 @@ class ManiSkillEnv(EnvBase):
 
     def __init__(
         self,
-        task: str = "PickCube",
-        suite: str = "id",
+        task: str | TaskSpec = "PickCube",
+        suite: str | SuiteSpec = "id",
         *,
         chunk: ChunkConfig | None = None,
         num_envs: int = 1,
         sim_backend: str = "physx_cpu",
         obs_mode: str = "state",
         control_mode: str | None = None,
-        horizon: int | None = None,
+        episode_length: int | None = None,
         seed: int | None = None,
         device: str | torch.device | None = None,
         render_backend: str = "none",
@@ -138,7 +138,17 @@ class ManiSkillEnv(EnvBase):
         chunk_ee_pos_key: str = "chunk_ee_pos",
         task_kwargs: dict[str, Any] | None = None,
         seed_schedule: list[int] | None = None,
+        horizon: int | None = None,
     ) -> None:
+        if horizon is not None:
+            import warnings
+
+            warnings.warn(
+                "ManiSkillEnv(horizon=...) is deprecated; use episode_length=",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            episode_length = episode_length or horizon
         self.task_spec = get_task(task)
         self.suite_spec = get_suite(self.task_spec.name, suite, obs_mode)
         if sim_backend not in _SIM_BACKENDS:
@@ -152,12 +162,13 @@ class ManiSkillEnv(EnvBase):
             )
         self.chunk = chunk
         self.control_mode = control_mode or self.task_spec.control_mode
-        self.horizon = int(horizon or self.task_spec.horizon)
-        if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
-        if chunk is not None and self.horizon % chunk.executed:
+        self.episode_length = int(episode_length or self.task_spec.episode_length)
+        if self.episode_length < 1:
+            raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
+        if chunk is not None and self.episode_length % chunk.executed:
             raise ValueError(
-                f"horizon ({self.horizon}) must be a multiple of executed (R={chunk.executed}) "
+                f"episode_length ({self.episode_length}) must be a multiple of executed "
+                f"(R={chunk.executed}) "
                 "so that every env reaches its horizon at a policy query"
             )
         self.obs_mode = obs_mode
@@ -183,6 +194,11 @@ class ManiSkillEnv(EnvBase):
         register_tasks()
         kwargs = dict(self.suite_spec.task_kwargs)
         kwargs.update(task_kwargs or {})
+        if self.suite_spec.sim_config:
+            kwargs["sim_config"] = {
+                **dict(self.suite_spec.sim_config),
+                **kwargs.get("sim_config", {}),
+            }
         self._env = gym.make(
             self.task_spec.env_id,
             num_envs=num_envs,
@@ -224,9 +240,9 @@ class ManiSkillEnv(EnvBase):
         high = torch.as_tensor(space.high, dtype=torch.float32)
         self.action_dim = int(low.numel())
         if self.chunk is not None:
-            shape = (*bs, self.chunk.horizon, self.action_dim)
-            low = low.expand(self.chunk.horizon, -1)
-            high = high.expand(self.chunk.horizon, -1)
+            shape = (*bs, self.chunk.chunk_length, self.action_dim)
+            low = low.expand(self.chunk.chunk_length, -1)
+            high = high.expand(self.chunk.chunk_length, -1)
         else:
             shape = (*bs, self.action_dim)
         self.action_spec = Bounded(
@@ -248,7 +264,7 @@ class ManiSkillEnv(EnvBase):
                 0, 255, shape=(*bs, *obs["pixels"].shape[-3:]), dtype=torch.uint8
             )
         if self.chunk is not None:
-            specs[k["chunk_ee_pos"]] = Unbounded((*bs, self.chunk.horizon, 3))
+            specs[k["chunk_ee_pos"]] = Unbounded((*bs, self.chunk.chunk_length, 3))
         self.observation_spec = Composite(specs, shape=bs)
         self.reward_spec = Unbounded((*bs, 1))
         done = Categorical(2, shape=(*bs, 1), dtype=torch.bool)
@@ -365,9 +381,9 @@ class ManiSkillEnv(EnvBase):
             out[k["pixels"]] = self._shape(obs["pixels"])
         if self.chunk is not None:
             if chunk_pos is None:  # after a reset: the "stationary" chunk at the current pose
-                chunk_pos = obs["ee_pos"].unsqueeze(-2).expand(-1, self.chunk.horizon, 3)
+                chunk_pos = obs["ee_pos"].unsqueeze(-2).expand(-1, self.chunk.chunk_length, 3)
             out[k["chunk_ee_pos"]] = self._shape(chunk_pos.contiguous())
-        truncated = (self._elapsed >= self.horizon).reshape(self.num_envs, 1)
+        truncated = (self._elapsed >= self.episode_length).reshape(self.num_envs, 1)
         if reset:
             truncated = torch.zeros_like(truncated)
         out["truncated"] = self._shape(truncated)
@@ -407,12 +423,12 @@ class ManiSkillEnv(EnvBase):
         if self.chunk is None:
             raw, reward, success = self._sim_step(action)
             return self._pack(self._convert_obs(raw), success, reward, reset=False)
-        if action.shape[-2:] != (self.chunk.horizon, self.action_dim):
+        if action.shape[-2:] != (self.chunk.chunk_length, self.action_dim):
             raise ValueError(
                 f"action chunk has shape {tuple(action.shape)}; expected "
-                f"{(*self.batch_size, self.chunk.horizon, self.action_dim)} (H, D)"
+                f"{(*self.batch_size, self.chunk.chunk_length, self.action_dim)} (H, D)"
             )
-        chunk = action.reshape(self.num_envs, self.chunk.horizon, self.action_dim)
+        chunk = action.reshape(self.num_envs, self.chunk.chunk_length, self.action_dim)
         query_pos = self._env.agent.tcp.pose.p.float().to(chunk.device)
         chunk_pos = chunk_to_ee_positions(
             chunk, query_pos, self.control_mode, self._delta_scale.to(chunk.device)
@@ -429,6 +445,12 @@ class ManiSkillEnv(EnvBase):
             query_ee_pos=query_pos,
             chunk_pos=chunk_pos,
         )
+
+    @property
+    def horizon(self) -> int:
+        """The episode length (:attr:`episode_length`); kept for code written before the
+        rename, which gave ``horizon`` to the chunk length too."""
+        return self.episode_length
 
     # ------------------------------------------------------------------------- helpers
     def reset_with_seed(self, episode_seed: int) -> TensorDictBase:
@@ -453,8 +475,8 @@ class ManiSkillEnv(EnvBase):
             "control_mode": self.control_mode,
             "obs_mode": self.obs_mode,
             "sim_backend": self.sim_backend,
-            "horizon": self.horizon,
-            "chunk": None if self.chunk is None else [self.chunk.horizon, self.chunk.executed],
+            "episode_length": self.episode_length,
+            "chunk": None if self.chunk is None else [self.chunk.chunk_length, self.chunk.executed],
         }
 
     def close(self, *, raise_if_closed: bool = True) -> None:

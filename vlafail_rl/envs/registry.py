@@ -22,6 +22,12 @@ families. Physical perturbations (layout, object, scene) are task options of
 
 Visual suites change nothing a state observation contains, so they are offered only to
 image-observation envs (``list_suites(task, obs_mode="rgb")``).
+
+Both tables are open: :func:`register_task` adds any registered ManiSkill3 task (e.g. your
+own ``@register_env`` class) and :func:`register_suite` any OOD setting (task keyword
+arguments, ``sim_config`` overrides, observation/action noise, latency), from your own code;
+the CLI imports such code with ``--plugin your.module``. Collection ships the specs to its
+worker processes, so workers need not import your code.
 """
 
 from __future__ import annotations
@@ -38,6 +44,8 @@ __all__ = [
     "get_suite",
     "get_task",
     "list_suites",
+    "register_suite",
+    "register_task",
     "register_tasks",
 ]
 
@@ -49,20 +57,30 @@ class TaskSpec:
     Attributes:
         name: the short name users pass (``"PickCube"``).
         env_id: the registered gymnasium id of the vlafail task class.
-        class_name: the task class in :mod:`vlafail_rl.envs.tasks.tabletop`.
+        class_name: the task class in :mod:`vlafail_rl.envs.tasks.tabletop`, or None for a
+            task registered with :func:`register_task` (its ``env_id`` is used as it is).
         base_env_id: the ManiSkill task it extends (also the motion planner's task name).
-        horizon: fixed episode length in control steps (a multiple of 16 and of 8).
+        episode_length: fixed episode length T in control steps (a multiple of R).
         control_mode: the default control mode of policies and demonstrations.
         supports_object_scale: whether the ``large`` suite exists for it.
+        suite_kwargs: the task keyword arguments the physical OOD suites may pass (layout,
+            mass, friction, ...); None: all (the vlafail task classes take them all).
     """
 
     name: str
     env_id: str
-    class_name: str
+    class_name: str | None
     base_env_id: str
-    horizon: int
+    episode_length: int
     control_mode: str
     supports_object_scale: bool = False
+    suite_kwargs: frozenset[str] | None = None
+
+    @property
+    def horizon(self) -> int:
+        """The episode length (its name before the chunk length and the episode length got
+        one word each)."""
+        return self.episode_length
 
 
 @dataclass(frozen=True)
@@ -76,19 +94,30 @@ class SuiteSpec:
     obs_noise_std: float = 0.0
     action_noise_std: float = 0.0
     action_latency: int = 0
+    sim_config: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+    """ManiSkill ``sim_config`` overrides (e.g. ``{"sim_freq": 50}``), passed to ``gym.make``."""
+    tasks: frozenset[str] | None = None
+    """The tasks it applies to (None: every task whose ``suite_kwargs`` allow its kwargs)."""
 
     @property
     def is_id(self) -> bool:
         return self.family == "id"
 
+    def applies_to(self, task: TaskSpec) -> bool:
+        if self.tasks is not None and task.name not in self.tasks:
+            return False
+        if task.suite_kwargs is not None and not set(self.task_kwargs) <= task.suite_kwargs:
+            return False
+        return self.name != "large" or task.supports_object_scale
 
-def _spec(name: str, horizon: int, mode: str, scale: bool = False) -> TaskSpec:
+
+def _spec(name: str, episode_length: int, mode: str, scale: bool = False) -> TaskSpec:
     return TaskSpec(
         name=name,
         env_id=f"VLAFail-{name}-v1",
         class_name=f"VLAFail{name}",
         base_env_id=f"{name}-v1",
-        horizon=horizon,
+        episode_length=episode_length,
         control_mode=mode,
         supports_object_scale=scale,
     )
@@ -97,7 +126,7 @@ def _spec(name: str, horizon: int, mode: str, scale: bool = False) -> TaskSpec:
 # Horizons exceed the motion-planned demonstrations (seen: PickCube <= 74 steps, StackCube
 # <= 107, PushCube <= 72, PullCube <= 79, LiftPegUpright <= 183, PegInsertionSide <= 178).
 # The peg tasks need rotation, so their policies act in pd_ee_delta_pose.
-TASKS: MappingProxyType[str, TaskSpec] = MappingProxyType(
+_TASKS: dict[str, TaskSpec] = dict(
     {
         t.name: t
         for t in (
@@ -110,6 +139,8 @@ TASKS: MappingProxyType[str, TaskSpec] = MappingProxyType(
         )
     }
 )
+TASKS: MappingProxyType[str, TaskSpec] = MappingProxyType(_TASKS)
+"""The registered tasks by name (a read-only view; :func:`register_task` adds to it)."""
 
 
 def _suite(name: str, family: str, description: str, **kw: Any) -> SuiteSpec:
@@ -117,7 +148,7 @@ def _suite(name: str, family: str, description: str, **kw: Any) -> SuiteSpec:
     return SuiteSpec(name, family, description, task_kwargs, **kw)
 
 
-SUITES: MappingProxyType[str, SuiteSpec] = MappingProxyType(
+_SUITES: dict[str, SuiteSpec] = dict(
     {
         s.name: s
         for s in (
@@ -164,37 +195,180 @@ SUITES: MappingProxyType[str, SuiteSpec] = MappingProxyType(
         )
     }
 )
+SUITES: MappingProxyType[str, SuiteSpec] = MappingProxyType(_SUITES)
+"""The registered suites by name (a read-only view; :func:`register_suite` adds to it)."""
 
 
-def get_task(name: str) -> TaskSpec:
-    """The task called ``name`` (e.g. ``"PickCube"``; ``"PickCube-v1"`` is accepted too).
+def register_task(
+    name: str,
+    env_id: str,
+    episode_length: int,
+    control_mode: str,
+    *,
+    base_env_id: str | None = None,
+    supports_object_scale: bool = False,
+    suite_kwargs: tuple[str, ...] | frozenset[str] = (),
+    replace: bool = False,
+) -> TaskSpec:
+    """Adds a ManiSkill3 task under ``name`` (e.g. one of ManiSkill's own, or your class
+    registered with ``mani_skill.utils.registration.register_env``).
+
+    Args:
+        name: the short name to pass to the CLI, the pipeline and :class:`ManiSkillEnv`.
+        env_id: its gymnasium id (``"PlaceSphere-v1"``).
+        episode_length: fixed episode length T in control steps (a multiple of R).
+        control_mode: the control mode policies and demonstrations use.
+        base_env_id: the task whose motion planner makes its demos (default ``env_id``).
+        supports_object_scale: whether the ``large`` suite applies.
+        suite_kwargs: the task keyword arguments your class accepts, so that only suites
+            passing those apply (the built-in physical suites pass ``layout_scale``,
+            ``mass_scale``, ``friction``, ``object_scale``, ``num_distractors``); the
+            actuation/sensing suites need none and always apply.
+        replace: allow replacing a registered task of that name.
+
+    Example:
+        >>> spec = register_task("PlaceSphere", "PlaceSphere-v1", 96, "pd_ee_delta_pos")
+        >>> list_suites("PlaceSphere")
+        ['id', 'obs-noise', 'action-noise', 'latency']
+        >>> unregister_task("PlaceSphere")
+    """
+    if name in _TASKS and not replace:
+        raise ValueError(f"a task named {name!r} is registered already (pass replace=True)")
+    if (
+        isinstance(episode_length, bool)
+        or not isinstance(episode_length, int)
+        or episode_length < 1
+    ):
+        raise ValueError(f"episode_length must be a positive int, got {episode_length!r}")
+    spec = TaskSpec(
+        name=name,
+        env_id=env_id,
+        class_name=None,
+        base_env_id=base_env_id or env_id,
+        episode_length=episode_length,
+        control_mode=control_mode,
+        supports_object_scale=supports_object_scale,
+        suite_kwargs=frozenset(suite_kwargs),
+    )
+    _TASKS[name] = spec
+    return spec
+
+
+def unregister_task(name: str) -> None:
+    """Removes a task added with :func:`register_task` (the built-in ones stay)."""
+    if name in _TASKS and _TASKS[name].class_name is None:
+        del _TASKS[name]
+
+
+def register_suite(
+    name: str,
+    family: str,
+    description: str,
+    *,
+    task_kwargs: dict[str, Any] | None = None,
+    sim_config: dict[str, Any] | None = None,
+    obs_noise_std: float = 0.0,
+    action_noise_std: float = 0.0,
+    action_latency: int = 0,
+    tasks: tuple[str, ...] | None = None,
+    replace: bool = False,
+) -> SuiteSpec:
+    """Adds an OOD setting under ``name`` (a deterministic, seeded perturbation).
+
+    Args:
+        name: the suite's name (``--suite name``).
+        family: its failure family (``"layout"``, ``"object"``, ``"scene"``,
+            ``"actuation"``, ``"visual"`` or your own; ``"visual"`` suites are offered to
+            image observations only).
+        description: one line for ``vlafail suites`` and the report.
+        task_kwargs: keyword arguments of the task class (e.g. ``{"mass_scale": 2.0}``).
+        sim_config: ManiSkill ``sim_config`` overrides for ``gym.make``.
+        obs_noise_std, action_noise_std, action_latency: perturbations ManiSkillEnv applies
+            around the simulator with its own seeded generator.
+        tasks: the tasks it applies to (None: all whose accepted kwargs allow it).
+        replace: allow replacing a registered suite of that name.
+
+    Example:
+        >>> s = register_suite("stiff", "actuation", "actions applied 4 steps late",
+        ...                    action_latency=4)
+        >>> "stiff" in list_suites("PickCube")
+        True
+        >>> unregister_suite("stiff")
+    """
+    if name in _SUITES and not replace:
+        raise ValueError(f"a suite named {name!r} is registered already (pass replace=True)")
+    if family == "id":
+        raise ValueError("family 'id' is the training distribution's; choose an OOD family")
+    for label, value in (("obs_noise_std", obs_noise_std), ("action_noise_std", action_noise_std)):
+        if not value >= 0:
+            raise ValueError(f"{label} must be >= 0, got {value!r}")
+    if (
+        isinstance(action_latency, bool)
+        or not isinstance(action_latency, int)
+        or action_latency < 0
+    ):
+        raise ValueError(f"action_latency must be an int >= 0, got {action_latency!r}")
+    spec = SuiteSpec(
+        name,
+        family,
+        description,
+        MappingProxyType(dict(task_kwargs or {})),
+        obs_noise_std,
+        action_noise_std,
+        action_latency,
+        MappingProxyType(dict(sim_config or {})),
+        None if tasks is None else frozenset(tasks),
+    )
+    _SUITES[name] = spec
+    return spec
+
+
+_BUILTIN_SUITES = frozenset(_SUITES)
+
+
+def unregister_suite(name: str) -> None:
+    """Removes a suite added with :func:`register_suite` (the built-in ones stay)."""
+    if name not in _BUILTIN_SUITES:
+        _SUITES.pop(name, None)
+
+
+def get_task(name: str | TaskSpec) -> TaskSpec:
+    """The task called ``name`` (e.g. ``"PickCube"``; ``"PickCube-v1"`` is accepted too); a
+    :class:`TaskSpec` is returned as it is (worker processes get specs, not names).
 
     Raises:
         ValueError: naming the valid tasks.
     """
+    if isinstance(name, TaskSpec):
+        return name
+    if name in _TASKS:
+        return _TASKS[name]
     key = name.removeprefix("VLAFail-").removesuffix("-v1")
     if key not in TASKS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
     return TASKS[key]
 
 
-def list_suites(task: str, obs_mode: str = "state") -> list[str]:
+def list_suites(task: str | TaskSpec, obs_mode: str = "state") -> list[str]:
     """Names of the suites available for ``task`` with ``obs_mode`` observations (``id`` first)."""
     spec = get_task(task)
     return [
         s
         for s, suite in SUITES.items()
-        if (s != "large" or spec.supports_object_scale)
-        and (suite.family != "visual" or obs_mode == "rgb")
+        if suite.applies_to(spec) and (suite.family != "visual" or obs_mode == "rgb")
     ]
 
 
-def get_suite(task: str, suite: str, obs_mode: str = "state") -> SuiteSpec:
-    """The suite called ``suite`` of ``task``.
+def get_suite(task: str | TaskSpec, suite: str | SuiteSpec, obs_mode: str = "state") -> SuiteSpec:
+    """The suite called ``suite`` of ``task`` (a :class:`SuiteSpec` is checked and returned).
 
     Raises:
         ValueError: naming the valid suites of that task (visual suites need ``obs_mode="rgb"``).
     """
+    if isinstance(suite, SuiteSpec):
+        if suite.family == "visual" and obs_mode != "rgb":
+            raise ValueError(f"suite {suite.name!r} is visual: it needs obs_mode='rgb'")
+        return suite
     valid = list_suites(task, obs_mode)
     if suite not in valid:
         hint = " (visual suites need obs_mode='rgb')" if suite in SUITES else ""
@@ -214,7 +388,7 @@ def register_tasks() -> None:
     from vlafail_rl.envs.tasks import tabletop
 
     for spec in TASKS.values():
-        if spec.env_id not in REGISTERED_ENVS:
-            register_env(spec.env_id, max_episode_steps=spec.horizon)(
+        if spec.class_name is not None and spec.env_id not in REGISTERED_ENVS:
+            register_env(spec.env_id, max_episode_steps=spec.episode_length)(
                 getattr(tabletop, spec.class_name)
             )

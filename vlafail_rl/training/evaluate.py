@@ -59,7 +59,7 @@ def evaluate_success(
         render_backend=render_backend,
     )
     actor = FlowPolicyActor(policy, noise=noise, features=False)
-    queries = env.horizon // c.executed
+    queries = env.episode_length // c.executed
     successes = 0
     policy.eval()
     try:

@@ -191,14 +191,13 @@ def _finish_loggers(loggers: list[Any], cfg: TrainConfig, summary: dict[str, Any
     for lg in loggers:
         if not isinstance(lg, WandbLogger):
             continue
-        from vlafail_rl.report.dashboard import checkpoint_alias, checkpoint_artifact
+        from vlafail_rl.report.dashboard import log_checkpoint
 
         run = lg.experiment
         keys = ("id_success", "train_seconds", "first_loss", "last_loss", "fingerprint")
         run.summary.update({k: summary[k] for k in keys})
         meta = {k: v for k, v in summary.items() if k not in ("checkpoint", "data")}
-        art = checkpoint_artifact(cfg.task, summary["checkpoint"], summary["fingerprint"], meta)
-        run.log_artifact(art, aliases=["latest", checkpoint_alias(summary["fingerprint"])])
+        log_checkpoint(run, cfg.task, summary["checkpoint"], summary["fingerprint"], meta)
         run.finish()
 
 
