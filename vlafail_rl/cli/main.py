@@ -63,6 +63,29 @@ _USER_ERRORS = (ValueError, OSError, RuntimeError, KeyError)
 """Errors from bad input (arguments, files, a busy folder): one line, no traceback."""
 
 
+def _import_plugins(args: list[str]) -> list[str]:
+    """Imports the modules named by ``--plugin MODULE`` (repeatable) and ``VLAFAIL_PLUGINS``
+    (comma-separated), e.g. code that calls ``register_task`` / ``register_suite`` /
+    ``register_detector`` / ``register_policy_format``; returns the other arguments."""
+    import importlib
+
+    names = [m for m in os.environ.get("VLAFAIL_PLUGINS", "").split(",") if m.strip()]
+    rest: list[str] = []
+    it = iter(args)
+    for a in it:
+        if a == "--plugin":
+            names.append(next(it, ""))
+        elif a.startswith("--plugin="):
+            names.append(a.split("=", 1)[1])
+        else:
+            rest.append(a)
+    for name in names:
+        if not name.strip():
+            raise ImportError("--plugin needs a module name")
+        importlib.import_module(name.strip())
+    return rest
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``vlafail`` console script.
 
@@ -72,6 +95,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args or os.environ.get("VLAFAIL_DEBUG", "") not in ("", "0")
     args = [a for a in args if a != "--debug"]
+    try:
+        args = _import_plugins(args)
+    except ImportError as err:
+        print(f"vlafail: error: --plugin: {err}", file=sys.stderr)
+        return 2
     if args[:1] == ["--version"]:
         print(f"vlafail-rl {__version__}")
         return 0
@@ -82,7 +110,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             prog="vlafail",
             description=f"vlafail-rl {__version__}: runtime failure detection (LLMD, ACC, FAIL) "
             "for chunked flow-matching robot policies. Add --debug to any command for "
-            "tracebacks, --version for the version.",
+            "tracebacks, --plugin MODULE to import your own tasks, suites, detectors or "
+            "policy formats first, --version for the version.",
         )
     except ValueError as err:  # a dataclass __post_init__ refusing an argument's value
         if debug:
