@@ -16,8 +16,8 @@ import pytest
 
 from vlafail_rl.calibration import ThresholdSet, calibrate
 from vlafail_rl.data.rollouts import load_rollouts
+from vlafail_rl.data.scores import load_scores
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
-from vlafail_rl.pipeline.stages import load_scores
 from vlafail_rl.training import PolicyArch
 
 pytestmark = pytest.mark.slow
@@ -61,7 +61,7 @@ def first(tmp_path_factory):
 
 
 def test_every_stage_runs_and_the_report_holds_real_results(first):
-    _, result = first
+    cfg, result = first
     assert result["events"] and all(ev == "ran" for _, ev in result["events"])
     names = [n for n, _ in result["events"]]
     for stage in (
@@ -91,8 +91,46 @@ def test_every_stage_runs_and_the_report_holds_real_results(first):
     assert doc["num_test"] == 8 and len(doc["seeds"]) == 2
     assert list(doc["summary"]) == ["ace", "diff", "stac", "acc", "llmd", "fail"]
     assert {"llmd_global", "acc_novnorm", "acc_O2"} <= set(doc["ablations"])
-    assert result["wandb_sync"].startswith("wandb sync ")
-    assert Path(result["wandb_sync"].split(" ", 2)[2]).is_dir()
+    _check_wandb_runs(cfg, result)
+
+
+def _check_wandb_runs(cfg, result):
+    """The real run's W&B runs, read back from their offline files: one group, live stages."""
+    import shlex
+
+    from vlafail_rl.report.dashboard import checkpoint_ref, group_runs, wandb_dirs
+
+    runs = group_runs(cfg.run_dir, wait=60)  # W&B writes the files after finish returns
+    assert {r.job_type for r in runs} == {"train", "pipeline"}  # no checkpoint run needed
+    for r in runs:
+        assert r.group == str(cfg.run_dir.resolve()) and r.tags == ("PushCube",)
+    train = next(r for r in runs if r.job_type == "train")
+    pipe = next(r for r in runs if r.job_type == "pipeline")
+    assert train.name == "train-PushCube-run" and pipe.name == "pipeline-run"
+    assert len([h for h in train.history if "train/loss" in h]) == 1500 // 50 + 1
+    fingerprint = result["runs"][0]["train"]["fingerprint"]
+    ref = checkpoint_ref("PushCube", fingerprint)
+    assert any(
+        a["type"] == "model" and f"fp-{fingerprint}" in a["aliases"] for a in train.artifacts
+    )
+    # every stage logged as it finished, with the task's metrics before the report stage
+    assert [h["stage/done"] for h in pipe.history if "stage/done" in h] == list(
+        range(1, len(result["events"]) + 1)
+    )
+    s = pipe.summary
+    keys = {
+        d: {k.removeprefix(f"PushCube/{d}/") for k in s if k.startswith(f"PushCube/{d}/")}
+        for d in ("ace", "diff", "stac", "acc", "llmd", "fail")
+    }
+    assert len({frozenset(k) for k in keys.values()}) == 1, keys
+    assert {"aucpdt/mean", "aucpdt/ci", "detection_time/mean", "detection_time/ci"} <= keys["ace"]
+    assert isinstance(s["PushCube/fail/aucpdt/ci"], (int, float))  # two seeds: a CI
+    assert "PushCube/suites/heavy/fail/recall" in s and "PushCube/ablations/acc_O2/aucpdt" in s
+    arts = {a["name"]: a for a in pipe.artifacts if a["type"] != "run_table"}
+    assert set(arts) == {"PushCube-llmd", "PushCube-thresholds", "report-run"}
+    assert arts["report-run"]["metadata"]["uses"] == [ref] == pipe.config["artifact_uses"]
+    args = shlex.split(result["wandb_sync"])
+    assert args[:2] == ["wandb", "sync"] and [Path(a) for a in args[2:]] == wandb_dirs(cfg.run_dir)
 
 
 def test_scores_are_the_live_ones_and_seeds_change_only_seeded_detectors(first):

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import shlex
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -36,6 +37,8 @@ TASK = "PushCube"
 DETECTORS = ["ace", "diff", "stac", "acc", "llmd", "fail"]
 FINGERPRINT = "0123456789abcdef"
 STEPS = 10
+WAIT = 60.0
+"""Seconds to wait for W&B to write the run files (it writes them after finish returns)."""
 # (suite, failed) of the test episodes: both classes in the pool, no failure in suite "easy"
 TESTS = [("id", f) for f in (0, 0, 0, 0, 1, 1)] + [("heavy", f) for f in (0, 0, 1, 1, 1, 1)]
 
@@ -167,12 +170,12 @@ def pipeline(tmp_path_factory):
 
 
 def _runs(cfg, job_type: str) -> list:
-    return [r for r in group_runs(cfg.run_dir) if r.job_type == job_type]
+    return [r for r in group_runs(cfg.run_dir, wait=WAIT) if r.job_type == job_type]
 
 
 def test_every_run_shares_the_group_and_tags_and_is_named_after_task_and_preset(pipeline):
     cfg, _, _ = pipeline
-    runs = group_runs(cfg.run_dir)
+    runs = group_runs(cfg.run_dir, wait=WAIT)
     assert {r.name for r in runs} >= {"train-PushCube-quick", "pipeline-quick"}
     for r in runs:
         assert r.group == str(cfg.run_dir.resolve())
@@ -329,19 +332,22 @@ def test_the_sync_command_uploads_every_run_of_the_group(pipeline):
     assert dirs == wandb_dirs(cfg.run_dir)
     assert cfg.run_dir.resolve() / TASK / "train" / "wandb" in dirs
     out = _wandb_sync_dry_run(result["wandb_sync"])
-    assert f"Would sync {len(group_runs(cfg.run_dir))} run(s)" in out, out
+    assert f"Would sync {len(group_runs(cfg.run_dir, wait=WAIT))} run(s)" in out, out
 
 
-def test_a_fully_cached_rerun_keeps_no_new_run_and_the_same_sync_file(pipeline):
+def test_a_fully_cached_rerun_keeps_no_new_run_and_the_same_sync_file(pipeline, tmp_path):
     cfg, _, _ = pipeline
-    before = [r.path for r in group_runs(cfg.run_dir)]
+    before = [r.path for r in group_runs(cfg.run_dir, wait=WAIT)]
     sync_file = cfg.run_dir / "wandb_sync.txt"
     mtime = sync_file.stat().st_mtime_ns
     again = run_pipeline(cfg)
     assert all(ev == "skipped" for _, ev in again["events"])
-    assert [r.path for r in group_runs(cfg.run_dir)] == before
+    assert [r.path for r in group_runs(cfg.run_dir, wait=WAIT)] == before
     assert sync_file.stat().st_mtime_ns == mtime
     assert again["wandb_sync"] == sync_file.read_text().strip()
+    # no link left pointing at the removed run: the folder can be copied
+    assert not [p for p in (cfg.run_dir / "wandb").iterdir() if p.is_symlink() and not p.exists()]
+    shutil.copytree(cfg.run_dir, tmp_path / "copy")
 
 
 def test_a_rebuilt_report_is_a_run_of_the_same_group(pipeline):
@@ -359,7 +365,7 @@ def test_a_rebuilt_report_is_a_run_of_the_same_group(pipeline):
     assert report.config["artifact_uses"] == [ref]
     (art,) = [a for a in report.artifacts if a["type"] == "report"]
     assert art["name"] == "report-quick" and art["metadata"]["uses"] == [ref]
-    assert f"Would sync {len(group_runs(cfg.run_dir))} run(s)" in _wandb_sync_dry_run(
+    assert f"Would sync {len(group_runs(cfg.run_dir, wait=WAIT))} run(s)" in _wandb_sync_dry_run(
         out["wandb_sync"]
     )
 
@@ -370,9 +376,10 @@ def test_a_checkpoint_from_outside_the_run_folder_is_logged_by_a_checkpoint_run(
     ckpt.mkdir(parents=True)
     (ckpt / "config.json").write_text("{}")
     # a pipeline run in which no stage ran is not kept: only the checkpoint run is added
-    wb = WandbRun(cfg.run_dir, cfg.to_dict(), cfg.tasks, "pipeline", "offline")
-    wb.use_checkpoint(TASK, {"checkpoint": str(ckpt), "fingerprint": "f" * 16})
-    wb.finish()
+    for _ in range(2):  # the second time, the checkpoint run's artifact is found
+        wb = WandbRun(cfg.run_dir, cfg.to_dict(), cfg.tasks, "pipeline", "offline")
+        wb.use_checkpoint(TASK, {"checkpoint": str(ckpt), "fingerprint": "f" * 16})
+        wb.finish()
     (run,) = _runs(cfg, "checkpoint")
     assert run.name == "checkpoint-PushCube-quick" and run.group == str(cfg.run_dir.resolve())
     (art,) = [a for a in run.artifacts if a["type"] == "model"]
@@ -445,7 +452,7 @@ def test_the_report_builder_maps_each_panel_to_a_wandb_workspaces_panel(pipeline
     import types
 
     cfg, _, _ = pipeline
-    spec = _script().dashboard_spec(group_runs(cfg.run_dir))
+    spec = _script().dashboard_spec(group_runs(cfg.run_dir, wait=WAIT))
     names = ("Runset", "H1", "H2", "P", "PanelGrid", "BarPlot", "CustomChart", "Report")
     wr = types.SimpleNamespace(**{n: type(n, (_Call,), {}) for n in names})
     wr.WeavePanelSummaryTable = type("WeavePanelSummaryTable", (_Call,), {})

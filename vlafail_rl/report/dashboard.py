@@ -40,6 +40,7 @@ import re
 import shlex
 import shutil
 import struct
+import time
 import zlib
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -58,6 +59,7 @@ __all__ = [
     "checkpoint_artifact",
     "checkpoint_ref",
     "group_runs",
+    "log_checkpoint",
     "log_report_run",
     "read_offline_run",
     "run_labels",
@@ -154,6 +156,30 @@ def checkpoint_artifact(
     art = wandb.Artifact(f"{_artifact_name(task)}-checkpoint", type="model", metadata=meta)
     art.add_dir(str(checkpoint), name="checkpoint")
     return art
+
+
+_LOGGED_HERE: set[tuple[str, str]] = set()
+"""(W&B folder, checkpoint reference) logged by this process: its run files may not be written
+yet when a later run of the process looks for the artifact."""
+
+
+def log_checkpoint(
+    run: Any,
+    task: str,
+    checkpoint: str | Path,
+    fingerprint: str,
+    metadata: Mapping[str, Any] | None = None,
+) -> str:
+    """Logs a checkpoint folder to ``run`` as ``<task>-checkpoint:fp-<fingerprint>``.
+
+    Returns:
+        The reference (:func:`checkpoint_ref`).
+    """
+    art = checkpoint_artifact(task, checkpoint, fingerprint, metadata)
+    run.log_artifact(art, aliases=["latest", checkpoint_alias(fingerprint)])
+    ref = checkpoint_ref(task, fingerprint)
+    _LOGGED_HERE.add((str(Path(run.dir).resolve().parents[1]), ref))
+    return ref
 
 
 # --- what is logged: pure functions of metrics.json and the scores -------------------------
@@ -330,6 +356,9 @@ class OfflineRun:
     history: list[dict[str, Any]] = field(default_factory=list)
     artifacts: list[dict[str, Any]] = field(default_factory=list)
     """Logged artifacts: ``name``, ``type``, ``digest``, ``aliases``, ``metadata``, ``files``."""
+    complete: bool = False
+    """Whether the file holds the run's exit record (W&B writes the file after ``finish``
+    returns, so a run read at once from the same process may not be complete yet)."""
 
     def table(self, key: str) -> tuple[list[str], list[list[Any]]]:
         """Columns and rows of the ``wandb.Table`` last logged under ``key``."""
@@ -390,6 +419,8 @@ def read_offline_run(path: str | Path) -> OfflineRun:
             _remove(run.summary, rec.summary.remove)
         elif kind == "history":
             run.history.append(_update({}, rec.history.item))
+        elif kind == "exit":
+            run.complete = True
         elif kind == "artifact":
             a = rec.artifact
             run.artifacts.append(
@@ -405,15 +436,26 @@ def read_offline_run(path: str | Path) -> OfflineRun:
     return run
 
 
-def group_runs(run_dir: str | Path) -> list[OfflineRun]:
-    """Every W&B run written under a run folder (offline or online), oldest first."""
-    seen: dict[Path, OfflineRun] = {}
-    for d in wandb_dirs(run_dir):
-        for f in sorted(d.glob("*/*.wandb")):
-            folder = f.parent.resolve()
-            if folder not in seen:
-                seen[folder] = read_offline_run(f)
-    return sorted(seen.values(), key=lambda r: r.path.name.split("-", 2)[-1])
+def group_runs(run_dir: str | Path, wait: float = 0.0) -> list[OfflineRun]:
+    """Every W&B run written under a run folder (offline or online), oldest first.
+
+    Args:
+        wait: seconds to wait for runs whose file is not complete yet (W&B writes a run's
+            file in the background, also after ``finish`` returned); 0 reads them as they are.
+    """
+    deadline = time.monotonic() + wait
+    while True:
+        seen: dict[Path, OfflineRun] = {}
+        for d in wandb_dirs(run_dir):
+            for f in sorted(d.glob("*/*.wandb")):
+                if f.parent.name == "latest-run":  # W&B's link to the newest run (or a copy)
+                    continue
+                folder = f.parent.resolve()
+                if folder not in seen:
+                    seen[folder] = read_offline_run(f)
+        if all(r.complete for r in seen.values()) or time.monotonic() >= deadline:
+            return sorted(seen.values(), key=lambda r: r.path.name.split("-", 2)[-1])
+        time.sleep(0.2)
 
 
 def _has_artifact(folder: Path, name: str, alias: str) -> bool:
@@ -541,16 +583,14 @@ class WandbRun:
         ref = checkpoint_ref(task, fingerprint)
         name, alias = ref.split(":")
         train_dir = Path(ckpt).resolve().parent
-        logged = train_dir.is_relative_to(self.run_dir) and _has_artifact(
-            train_dir / "wandb", name, alias
-        )
-        if not logged:
+        folders = [self.run_dir / "wandb"]  # where checkpoint runs log it
+        if train_dir.is_relative_to(self.run_dir):
+            folders.insert(0, train_dir / "wandb")
+        if not any((str(f), ref) in _LOGGED_HERE or _has_artifact(f, name, alias) for f in folders):
             run = self._init("checkpoint", task)
             try:
                 meta = {k: train.get(k) for k in ("id_success", "train_seconds")}
-                run.log_artifact(
-                    checkpoint_artifact(task, ckpt, fingerprint, meta), aliases=["latest", alias]
-                )
+                log_checkpoint(run, task, ckpt, fingerprint, meta)
             finally:
                 run.finish()
         self._uses[task] = ref
@@ -709,6 +749,9 @@ class WandbRun:
         if self.kind == "pipeline" and not self.ran_any and not exit_code:
             if self.mode == "offline":
                 shutil.rmtree(folder, ignore_errors=True)
+                for link in folder.parent.iterdir():  # latest-run, debug.log: now dangling
+                    if link.is_symlink() and not link.exists():
+                        link.unlink()
                 logger.info("W&B: every stage was cached; the run was not kept")
         return sync_command(self.run_dir) if self.mode == "offline" else None
 
