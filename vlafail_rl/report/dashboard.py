@@ -1,38 +1,25 @@
 """Weights & Biases runs of a pipeline run folder: one group, logged live, artifacts with lineage.
 
 Every W&B run made for one run folder shares a **group** (the folder's resolved path) and
-**tags** (its tasks, and the preset's name when known), and is named after what it is and the
-folder's *label* (the preset's name, e.g. ``quick``, else the folder's name):
+**tags** (its tasks, and the preset's name when known), and is named after its kind and the
+folder's *label* (the preset's name, else the folder's name): ``train-<task>-<label>`` (the
+trainer's TorchRL ``WandbLogger`` run, which logs the ``<task>-checkpoint`` artifact),
+``pipeline-<label>`` (created when the pipeline starts, logging each stage as it finishes and
+each task's results once its ``evaluate`` stage is done), ``report-<label>`` (``vlafail
+report``) and, for a checkpoint no training run of the folder logged, ``checkpoint-<task>-
+<label>``. Every detector has the same summary keys (``<task>/<detector>/<metric>/mean`` and
+``.../ci``; NaN and missing values are ``null``).
 
-- ``train-<task>-<label>`` (job type ``train``): the trainer's TorchRL ``WandbLogger`` run, with
-  the loss / learning-rate / gradient-norm curves and the ``<task>-checkpoint`` artifact
-  (alias ``fp-<fingerprint>``);
-- ``pipeline-<label>`` (``pipeline``): created when ``vlafail pipeline`` starts; logs every stage
-  as it finishes or is skipped and, once a task's ``evaluate`` stage is done, that task's
-  metrics, tables, PR / PDT curves and its ``<task>-llmd`` and ``<task>-thresholds`` artifacts;
-  at the end the report's figures and the ``report-<label>`` artifact;
-- ``report-<label>`` (``report``): each ``vlafail report`` rebuild of the report;
-- ``checkpoint-<task>-<label>`` (``checkpoint``): only for a checkpoint no training run of the
-  folder logged (an external ``ckpt_root``).
-
-Summary keys, the same for every detector (NaN and missing values are written as ``null``):
-``<task>/<detector>/<metric>/mean`` and ``.../ci`` (95% CI half-width over seeds, ``null``
-with one seed) for every metric of :data:`METRICS`; ``<task>/ablations/<variant>/<metric>``
-(seed 0); ``<task>/suites/<suite>/{episodes,failures,success_rate}`` and
-``<task>/suites/<suite>/<detector>/recall`` (seed 0, at the main calibrated threshold);
-``<task>/{num_seeds,num_test,num_failed,id_success}``; ``stages/<task>/<stage>/{seconds,event}``.
-
-Offline (the default) every run lies under the run folder (``<run_dir>/wandb`` and
-``<run_dir>/<task>/train/wandb``): :func:`sync_command` is the ``wandb sync`` that uploads them
-all, and :func:`read_offline_run` reads a run back from its ``.wandb`` file. W&B refuses
-``use_artifact`` offline, so the artifacts a run uses are recorded in its config
-(``artifact_uses``) and in the report artifact's metadata (``uses``); online, the run calls
-``use_artifact`` itself, and ``scripts/wandb_dashboard.py --link`` records the use of synced
-offline runs. See docs/dashboards.md.
+Offline (the default) every run lies under the run folder: :func:`sync_command` uploads them
+all and :func:`read_offline_run` reads one back from its ``.wandb`` file. W&B refuses
+``use_artifact`` offline, so a run records the artifacts it uses in its config
+(``artifact_uses``) and in the report artifact's metadata (``uses``). The runs, every key, and
+the dashboard are described in docs/dashboards.md.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -75,6 +62,10 @@ PROJECT = "vlafail-rl"
 """The W&B project every run logs to."""
 METRICS = ("aucpr", "aucpdt", *THRESHOLD_COLUMNS)
 """Every detector's summary metrics, in this order (missing ones are written as null)."""
+MAX_GROUP = 128
+"""W&B's longest group name (its server refuses longer ones)."""
+MAX_TAG = 64
+"""W&B's longest tag."""
 
 
 def _num(value: Any) -> float | None:
@@ -101,7 +92,7 @@ class RunLabels:
     """Group, tags and name parts of the W&B runs of one run folder."""
 
     group: str
-    """The run folder, resolved."""
+    """The run folder, resolved (past 128 characters: a digest of it and its end)."""
     label: str
     """The preset's name when known, else the run folder's name."""
     preset: str | None
@@ -132,8 +123,22 @@ def run_labels(
     preset = (config or {}).get("preset")
     if not isinstance(preset, str) or not preset:
         preset = folder.name if folder.name in PRESETS else None
-    tags = tuple(dict.fromkeys([*tasks, *([preset] if preset else [])]))
-    return RunLabels(str(folder), preset or folder.name, preset, tags)
+    tags = tuple(dict.fromkeys(t[:MAX_TAG] for t in [*tasks, *([preset] if preset else [])]))
+    return RunLabels(_group_name(str(folder)), preset or folder.name, preset, tags)
+
+
+def _group_name(path: str) -> str:
+    """``path``, or (over W&B's 128 characters) a digest of it and its last characters.
+
+    Example:
+        >>> g = _group_name("/" + "a" * 200)
+        >>> len(g), g[8:10]
+        (128, '-…')
+    """
+    if len(path) <= MAX_GROUP:
+        return path
+    head = hashlib.sha256(path.encode()).hexdigest()[:8] + "-…"
+    return head + path[len(path) - (MAX_GROUP - len(head)) :]
 
 
 def checkpoint_alias(fingerprint: str) -> str:
