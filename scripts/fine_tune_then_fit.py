@@ -47,7 +47,7 @@ class Args:
     eval_episodes: int = 20
     calibration_episodes: int = 40
     """ID rollouts collected; their successful ones calibrate the thresholds."""
-    alpha: float = 0.05
+    cp_alpha: float = 0.05
     workers: int = 1
     wandb_mode: str = "offline"
 
@@ -97,8 +97,8 @@ def main(argv: list[str] | None = None) -> dict:
         "thresholds": None,
     }
     try:
-        thresholds = calibrate_rollouts(episodes, args.alpha, source=calib)
-    except ValueError as err:  # too few successes for alpha: say so, keep what was made
+        thresholds = calibrate_rollouts(episodes, args.cp_alpha, source=calib)
+    except ValueError as err:  # too few successes for cp_alpha: say so, keep what was made
         print(f"thresholds not calibrated: {err}; train longer or on more demos", file=sys.stderr)
         return result
     path = thresholds.save(args.out / "thresholds.json")

@@ -135,3 +135,25 @@ def test_suites_lists_every_task_and_rejects_unknown_ones(capsys):
     assert "latency" in out and "distractors" in out
     assert main(["suites", "--task", "Juggle"]) == 2
     assert "valid tasks: PickCube" in capsys.readouterr().err
+
+
+def test_renamed_flags_keep_working_with_a_deprecation_message(capsys):
+    from vlafail_rl.cli.main import _renamed_flags
+
+    args = _renamed_flags(
+        ["pipeline", "quick", "--v-min", "0.02", "--arch.width=64", "--seed", "1"]
+    )
+    assert args == [
+        "pipeline",
+        "quick",
+        "--acc.v-min",
+        "0.02",
+        "--train.arch.width=64",
+        "--seed",
+        "1",
+    ]
+    err = capsys.readouterr().err
+    assert "--v-min is deprecated and will be removed in 0.3; use --acc.v-min" in err
+    assert _renamed_flags(["train", "--ema", "0.9"]) == ["train", "--weight-ema", "0.9"]
+    assert _renamed_flags(["collect", "--ema", "0.5"]) == ["collect", "--acc-ema", "0.5"]
+    assert _renamed_flags(["evaluate", "--ema", "1"]) == ["evaluate", "--ema", "1"]  # untouched

@@ -34,7 +34,7 @@ def test_collect_stores_complete_scored_episodes(ckpt, tmp_path):
         torch.testing.assert_close(e.steps["acc"].squeeze(-1), offline, rtol=1e-4, atol=1e-6)
     # Calibration uses only successful episodes: with some it writes thresholds for LLMD and
     # ACC; with none (the untrained policy here may never succeed) it refuses, saying why.
-    calibrate_cmd = Calibrate(rollouts=tmp_path / "r", alpha=0.5)
+    calibrate_cmd = Calibrate(rollouts=tmp_path / "r", cp_alpha=0.5)
     if any(e.success for e in episodes):
         doc = json.loads(calibrate_cmd.run().read_text())
         assert doc["detectors"].keys() == {"llmd", "acc"}

@@ -16,9 +16,16 @@ from vlafail_rl.calibration import ThresholdSet
 from vlafail_rl.detectors import rank_fusion
 from vlafail_rl.metrics.summary import evaluate_detectors
 from vlafail_rl.pipeline.cache import StageCache
-from vlafail_rl.pipeline.config import PipelineConfig
+from vlafail_rl.pipeline.config import (
+    ACCSettings,
+    CalibrationSettings,
+    CollectSettings,
+    PipelineConfig,
+)
 from vlafail_rl.pipeline.evaluation import aggregate_seeds, evaluate_scores
 from vlafail_rl.pipeline.stages import _acc_variants, _thresholds_stage
+
+COLLECT30 = CollectSettings(calibration_rollouts=30)
 
 
 def _episodes(rng, n, shift=0.0):
@@ -103,7 +110,7 @@ def _brute_acc(chunks, r, overlap, v_min, alpha, vnorm):
 
 
 def test_acc_ablation_variants_follow_the_definition():
-    cfg = PipelineConfig(overlaps=(1, 3, 8), ema=0.8, v_min=1e-2)
+    cfg = PipelineConfig(acc=ACCSettings(overlaps=(1, 3, 8), ema=0.8, v_min=1e-2))
     chunks = torch.randn(6, 16, 3, generator=torch.Generator().manual_seed(0)).double().cumsum(1)
     out = _acc_variants(cfg, chunks, executed=8)
     assert set(out) == {"acc_novnorm", "acc_O1", "acc_O3"}  # O = 8 = H - R is the default ACC
@@ -140,14 +147,16 @@ def _fake_calibration(monkeypatch, successes: int, failures: int) -> list:
 
 def test_calibration_set_too_small_for_alpha_fails_the_thresholds_stage(tmp_path, monkeypatch):
     eps = _fake_calibration(monkeypatch, successes=15, failures=15)
-    cfg = PipelineConfig(run_dir=tmp_path, calibration_rollouts=30, calibration_sizes=(20,))
+    cfg = PipelineConfig(
+        run_dir=tmp_path, collect=COLLECT30, calibration=CalibrationSettings(sizes=(20,))
+    )
     cache = StageCache(tmp_path / "PickCube")
     calib = {"key": "c", "path": str(tmp_path / "PickCube" / "rollouts-calibration")}
-    with pytest.raises(RuntimeError, match=r"15 successful .* alpha=0\.05 need at least 19"):
+    with pytest.raises(RuntimeError, match=r"15 successful .* cp_alpha=0\.05 need at least 19"):
         _thresholds_stage(cfg, calib, cache)
     assert not (tmp_path / "PickCube" / "thresholds" / "thresholds.json").exists()
     # at alpha 0.1 (9 needed) the same 15 episodes give finite thresholds
-    out = _thresholds_stage(replace(cfg, alpha=0.1), calib, cache)
+    out = _thresholds_stage(replace(cfg, calibration=CalibrationSettings(0.1, (20,))), calib, cache)
     ts = ThresholdSet.load(out["path"])
     good = [e for e in eps if e.success]
     for d in ("llmd", "acc"):
@@ -158,7 +167,9 @@ def test_calibration_set_too_small_for_alpha_fails_the_thresholds_stage(tmp_path
 
 def test_no_successful_calibration_episode_fails_the_thresholds_stage(tmp_path, monkeypatch):
     _fake_calibration(monkeypatch, successes=0, failures=30)
-    cfg = PipelineConfig(run_dir=tmp_path, calibration_rollouts=30, calibration_sizes=(20,))
+    cfg = PipelineConfig(
+        run_dir=tmp_path, collect=COLLECT30, calibration=CalibrationSettings(sizes=(20,))
+    )
     calib = {"key": "c", "path": str(tmp_path / "rollouts-calibration")}
     with pytest.raises(RuntimeError, match=r"0 successful .* never succeeds"):
         _thresholds_stage(cfg, calib, StageCache(tmp_path))
@@ -167,12 +178,12 @@ def test_no_successful_calibration_episode_fails_the_thresholds_stage(tmp_path, 
 @pytest.mark.parametrize(
     ("field", "overrides"),
     [
-        ("calibration_sizes", {"calibration_sizes": (5, 18)}),
-        ("calibration_rollouts", {"calibration_rollouts": 10}),
-        ("calibration_sizes", {"calibration_sizes": (20,), "alpha": 0.01}),
+        ("calibration.sizes", {"calibration": CalibrationSettings(sizes=(5, 18))}),
+        ("collect.calibration_rollouts", {"collect": CollectSettings(calibration_rollouts=10)}),
+        ("calibration.sizes", {"calibration": CalibrationSettings(0.01, (20,))}),
     ],
 )
 def test_config_whose_calibration_cannot_reach_alpha_is_refused_before_any_work(field, overrides):
-    with pytest.raises(ValueError, match=f"raise {field} or alpha"):
+    with pytest.raises(ValueError, match=f"raise {field} or calibration.cp_alpha"):
         PipelineConfig(**overrides)
-    PipelineConfig(calibration_sizes=(5, 19))  # 19 reach alpha 0.05
+    PipelineConfig(calibration=CalibrationSettings(sizes=(5, 19)))  # 19 reach alpha 0.05

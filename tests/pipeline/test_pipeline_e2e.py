@@ -4,6 +4,7 @@ and the benchmark script that publishes the report."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import shutil
@@ -18,6 +19,14 @@ from vlafail_rl.calibration import ThresholdSet, calibrate
 from vlafail_rl.data.rollouts import load_rollouts
 from vlafail_rl.data.scores import load_scores
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
+from vlafail_rl.pipeline.config import (
+    ACCSettings,
+    BaselineSettings,
+    CalibrationSettings,
+    CollectSettings,
+    DemoSettings,
+    TrainSettings,
+)
 from vlafail_rl.training import PolicyArch
 
 pytestmark = pytest.mark.slow
@@ -27,23 +36,35 @@ ROOT = Path(__file__).resolve().parents[2]
 # successful episodes and the test set holds both classes).
 TINY = dict(
     tasks=("PushCube",),
-    demos=12,
-    train_steps=1500,
-    batch_size=64,
-    arch=PolicyArch(width=64, depth=2),
-    train_eval_episodes=2,
-    calibration_rollouts=10,
-    calibration_sizes=(2, 5),
-    # a finite conformal threshold from 1 successful episode on (alpha 0.05 would need 19,
+    demos=DemoSettings(num=12),
+    train=TrainSettings(
+        steps=1500, batch_size=64, eval_episodes=2, arch=PolicyArch(width=64, depth=2)
+    ),
+    collect=CollectSettings(calibration_rollouts=10, test_episodes=4, suites=("id", "heavy")),
+    # a finite conformal threshold from 1 successful episode on (cp_alpha 0.05 would need 19,
     # which the pipeline refuses as too few)
-    alpha=0.5,
-    test_episodes=4,
-    suites=("id", "heavy"),
-    samples=4,
+    calibration=CalibrationSettings(cp_alpha=0.5, sizes=(2, 5)),
+    baselines=BaselineSettings(samples=4),
+    acc=ACCSettings(overlaps=(2,)),
     seeds=2,
-    overlaps=(2,),
     wandb_mode="offline",
 )
+
+
+def _flags(flag: str, value: object) -> list[str]:
+    """Command-line flags that set ``value`` (nested configs field by field)."""
+    if dataclasses.is_dataclass(value):
+        return [
+            a
+            for f in dataclasses.fields(value)
+            for a in _flags(f"{flag}.{f.name.replace('_', '-')}", getattr(value, f.name))
+        ]
+    if isinstance(value, bool):
+        head, _, name = flag.rpartition(".")
+        return [flag if value else f"{head}.no-{name}"]
+    if isinstance(value, tuple):
+        return [flag, *map(str, value)] if value else []
+    return [] if value is None else [flag, str(value)]
 
 
 def _files(root: Path) -> dict[str, int]:
@@ -156,7 +177,8 @@ def test_scores_are_the_live_ones_and_seeds_change_only_seeded_detectors(first):
     assert calib, "the tiny policy never succeeded; TINY needs more training"
     ts = ThresholdSet.load(run["thresholds"]["path"])
     want = calibrate(
-        {k: [e.steps[k].reshape(-1) for e in calib[:5]] for k in ("llmd", "acc")}, cfg.alpha
+        {k: [e.steps[k].reshape(-1) for e in calib[:5]] for k in ("llmd", "acc")},
+        cfg.calibration.cp_alpha,
     )
     assert ts["llmd"] == want["llmd"] and ts["acc"] == want["acc"]
     assert len(s0.calibration["llmd"]) == min(5, len(calib))
@@ -198,7 +220,7 @@ def test_copied_run_folder_recomputes_nothing_and_reads_only_the_copy(first, tmp
 
 def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
     cfg, _ = first
-    result = run_pipeline(replace(cfg, samples=3))
+    result = run_pipeline(replace(cfg, baselines=replace(cfg.baselines, samples=3)))
     ran = {n.split("/")[-1] for n, ev in result["events"] if ev == "ran"}
     assert ran == {"scores-seed0", "scores-seed1", "evaluate", "report"}
     back = run_pipeline(cfg)  # the original inputs again: recomputed, cache keys restored
@@ -216,13 +238,7 @@ def test_benchmark_script_publishes_the_cached_report(first, tmp_path):
     docs = tmp_path / "docs" / "results.md"
     args = ["--pipeline.run-dir", str(cfg.run_dir), "--no-overhead", "--docs", str(docs)]
     for key, value in TINY.items():
-        flag = "--pipeline." + key.replace("_", "-")
-        if key == "arch":
-            args += ["--pipeline.arch.width", "64", "--pipeline.arch.depth", "2"]
-        elif isinstance(value, tuple):
-            args += [flag, *map(str, value)]
-        else:
-            args += [flag, str(value)]
+        args += _flags("--pipeline." + key.replace("_", "-"), value)
     out = module.main(args)
     assert all(ev == "skipped" for _, ev in out["events"])
     text = docs.read_text()

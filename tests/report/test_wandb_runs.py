@@ -24,6 +24,7 @@ from safetensors.torch import save_file
 
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
 from vlafail_rl.pipeline.cache import StageCache
+from vlafail_rl.pipeline.config import CalibrationSettings, CollectSettings
 from vlafail_rl.report.dashboard import (
     METRICS,
     WandbRun,
@@ -158,9 +159,8 @@ def pipeline(tmp_path_factory):
         cfg = PipelineConfig(
             tasks=(TASK,),
             run_dir=tmp / "quick",  # named after a preset: the runs are labelled "quick"
-            calibration_rollouts=10,
-            calibration_sizes=(2, 5),
-            alpha=0.5,
+            collect=CollectSettings(calibration_rollouts=10),
+            calibration=CalibrationSettings(cp_alpha=0.5, sizes=(2, 5)),
             seeds=2,
             figures=True,
             wandb_mode="offline",

@@ -44,7 +44,7 @@ def test_fine_tune_then_fit_writes_policy_stats_and_thresholds(tmp_path, capsys)
             "1",
             "--calibration-episodes",
             "2",
-            "--alpha",
+            "--cp-alpha",
             "0.5",
             "--wandb-mode",
             "disabled",

@@ -88,7 +88,7 @@ def rgb_trained(rgb_demos, tmp_path_factory):
         batch_size=32,
         lr=2e-3,
         warmup=5,
-        ema=0.0,
+        weight_ema=0.0,
         log_every=1,
         eval_episodes=1,
         wandb=False,

@@ -33,7 +33,7 @@ def trained(demos, tmp_path_factory):
         batch_size=64,
         lr=1e-3,
         warmup=20,
-        ema=0.0,
+        weight_ema=0.0,
         eval_episodes=1,
         wandb_mode="offline",
         arch=PolicyArch(width=64, depth=2, heads=2, flow_steps=8),

@@ -31,24 +31,25 @@ class Calibrate:
     """A collection of the ID suite (from `vlafail collect --suite id`)."""
     out: Path | None = None
     """Thresholds file (default: <rollouts>/thresholds.json)."""
-    alpha: float = 0.05
+    cp_alpha: float = 0.05
+    """Conformal significance level: the false-alarm rate bounded on successful episodes."""
     bonferroni: bool = False
     """Split alpha between LLMD and ACC so that FAIL's false-alarm rate stays below alpha."""
 
     def __post_init__(self) -> None:
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"--alpha must lie in (0, 1), got {self.alpha!r}")
+        if not 0.0 < self.cp_alpha < 1.0:
+            raise ValueError(f"--cp-alpha must lie in (0, 1), got {self.cp_alpha!r}")
 
     def run(self) -> Path:
         out = check_output_file(self.out or self.rollouts / "thresholds.json", "--out")
         episodes = load_rollouts(self.rollouts)
-        ts = calibrate_rollouts(episodes, self.alpha, self.bonferroni, source=self.rollouts)
+        ts = calibrate_rollouts(episodes, self.cp_alpha, self.bonferroni, source=self.rollouts)
         return ts.save(out)
 
 
 def main_calibrate(cmd: Calibrate) -> None:
     path = cmd.run()
-    print(f"Thresholds (alpha {cmd.alpha}) written to {path}")
+    print(f"Thresholds (cp_alpha {cmd.cp_alpha}) written to {path}")
 
 
 @dataclass

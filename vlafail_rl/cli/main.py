@@ -63,6 +63,59 @@ _USER_ERRORS = (ValueError, OSError, RuntimeError, KeyError)
 """Errors from bad input (arguments, files, a busy folder): one line, no traceback."""
 
 
+_RENAMED_FLAGS: dict[str, dict[str, str]] = {
+    # One name per concept (0.2): the old flags keep working until 0.3, with a warning.
+    "pipeline": {
+        "--demos": "--demos.num",
+        "--demo-workers": "--demos.workers",
+        "--train-steps": "--train.steps",
+        "--batch-size": "--train.batch-size",
+        "--lr": "--train.lr",
+        "--train-eval-episodes": "--train.eval-episodes",
+        "--calibration-rollouts": "--collect.calibration-rollouts",
+        "--test-episodes": "--collect.test-episodes",
+        "--suites": "--collect.suites",
+        "--workers": "--collect.workers",
+        "--calibration-sizes": "--calibration.sizes",
+        "--alpha": "--calibration.cp-alpha",
+        "--baselines": "--baselines.detectors",
+        "--samples": "--baselines.samples",
+        "--ace-alpha": "--baselines.ace-alpha",
+        "--lam": "--llmd.lam",
+        "--v-min": "--acc.v-min",
+        "--ema": "--acc.ema",
+        "--overlaps": "--acc.overlaps",
+    },
+    "collect": {"--ema": "--acc-ema"},
+    "train": {"--ema": "--weight-ema"},
+    "calibrate": {"--alpha": "--cp-alpha"},
+}
+_RENAMED_PREFIXES = {"pipeline": {"--arch.": "--train.arch."}}
+
+
+def _renamed_flags(args: list[str]) -> list[str]:
+    """Rewrites flags renamed in 0.2 to their new names, warning once per flag."""
+    command = next((a for a in args if not a.startswith("-")), None)
+    table = _RENAMED_FLAGS.get(command or "", {})
+    prefixes = _RENAMED_PREFIXES.get(command or "", {})
+    out = []
+    for a in args:
+        flag, eq, value = a.partition("=")
+        new = table.get(flag)
+        if new is None:
+            new = next(
+                (n + flag[len(o) :] for o, n in prefixes.items() if flag.startswith(o)), None
+            )
+        if new is not None:
+            print(
+                f"vlafail: {flag} is deprecated and will be removed in 0.3; use {new}",
+                file=sys.stderr,
+            )
+            a = new + eq + value
+        out.append(a)
+    return out
+
+
 def _import_plugins(args: list[str]) -> list[str]:
     """Imports the modules named by ``--plugin MODULE`` (repeatable) and ``VLAFAIL_PLUGINS``
     (comma-separated), e.g. code that calls ``register_task`` / ``register_suite`` /
@@ -100,6 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ImportError as err:
         print(f"vlafail: error: --plugin: {err}", file=sys.stderr)
         return 2
+    args = _renamed_flags(args)
     if args[:1] == ["--version"]:
         print(f"vlafail-rl {__version__}")
         return 0

@@ -35,7 +35,6 @@ import os
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -50,80 +49,17 @@ from vlafail_rl.policies.module import resize_pixels
 
 __all__ = ["DemoConfig", "build_dataset", "generate_demos", "load_dataset", "make_demo"]
 
+from vlafail_rl.data.config import (
+    OBS_MODES,
+    DemoConfig,
+    _check_image_size,
+)
+
 logger = logging.getLogger(__name__)
 
 DATASET_FORMAT = "vlafail-demos"
 DATASET_VERSION = 1
 _STEP_KEYS = ("obs", "action", "ee_pos", "ee_quat", "success")
-OBS_MODES = ("state", "rgb")
-CAMERA_SIZE = 128
-"""Side of the ManiSkill task cameras (``base_camera``) that ``rgb`` observations read."""
-
-
-@dataclass(frozen=True)
-class DemoConfig:
-    """What to generate.
-
-    Args:
-        task: task name.
-        num: successful demos wanted.
-        out_dir: dataset directory (episodes/, data/, dataset.json).
-        control_mode: the policy's control mode; defaults to the task's.
-        horizon: padded length in control steps; defaults to the task's.
-        start_seed: first seed tried; seeds are tried in increasing order.
-        max_seeds: give up after trying this many seeds (None: 20 x ``num``).
-        workers: parallel processes (each runs its own simulator).
-        obs_mode: ``"state"`` or ``"rgb"`` (also store every step's camera image as
-            ``pixels``; the state vector is then the one ``ManiSkillEnv(obs_mode="rgb")``
-            writes, without object poses).
-        image_size: with ``"rgb"``, the stored image side: the 128 x 128 camera image is
-            area-downsampled to it (0 keeps the camera's 128; must be a multiple of 8, as the
-            policy's image encoder requires). Ignored with ``"state"``.
-    """
-
-    task: str = "PickCube"
-    num: int = 10
-    out_dir: Path = Path("data/demos/PickCube")
-    control_mode: str | None = None
-    horizon: int | None = None
-    start_seed: int = 0
-    max_seeds: int | None = None
-    workers: int = 1
-    obs_mode: str = "state"
-    image_size: int = 64
-
-    def __post_init__(self) -> None:
-        get_task(self.task)  # a clear error naming the valid tasks
-        if self.num < 1:
-            raise ValueError(f"num must be >= 1, got {self.num}")
-        if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
-        if self.start_seed < 0:
-            raise ValueError(f"start_seed must be >= 0, got {self.start_seed}")
-        if self.obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
-        _check_image_size(self.image_size)
-
-    @property
-    def stored_image_size(self) -> int:
-        """The side of the stored images (0 for state demos)."""
-        if self.obs_mode != "rgb":
-            return 0
-        return self.image_size or CAMERA_SIZE
-
-
-def _check_image_size(image_size: int) -> None:
-    if (
-        isinstance(image_size, bool)
-        or not isinstance(image_size, int)
-        or image_size < 0
-        or image_size % 8
-        or image_size > CAMERA_SIZE
-    ):
-        raise ValueError(
-            f"image_size must be 0 (the camera's {CAMERA_SIZE}) or a multiple of 8 up to "
-            f"{CAMERA_SIZE}, got {image_size!r}"
-        )
 
 
 class _Recorder:
@@ -385,7 +321,7 @@ def generate_demos(cfg: DemoConfig, progress: bool = True) -> Path:
 def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
     spec = get_task(cfg.task)
     control_mode = cfg.control_mode or spec.control_mode
-    horizon = int(cfg.horizon or spec.episode_length)
+    horizon = int(cfg.episode_length or spec.episode_length)
     out = Path(cfg.out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
     image_size = cfg.stored_image_size

@@ -20,7 +20,6 @@ import functools
 import importlib.util
 import json
 import logging
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,8 +48,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-BACKENDS = ("process", "ray")
-RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
+from vlafail_rl.data.config import BACKENDS, RAY_INSTALL_HINT, CollectConfig  # noqa: E402
 
 _STEP_KEYS = {
     "observation": "observation",
@@ -76,57 +74,6 @@ def episode_seed(base_seed: int, index: int) -> int:
     return int(
         np.random.SeedSequence([base_seed & 0xFFFFFFFF, 7, index]).generate_state(1)[0] % 2**31
     )
-
-
-@dataclass
-class CollectConfig:
-    """Collect scored rollouts (LLMD, ACC, FAIL per step) of a policy on a task suite."""
-
-    ckpt: Path
-    """Policy checkpoint."""
-    stats: Path
-    """LLMD statistics of that checkpoint."""
-    task: str = "PickCube"
-    suite: str = "id"
-    episodes: int = 20
-    out: Path = Path("runs/rollouts/PickCube-id")
-    workers: int = 1
-    seed: int = 0
-    """Base seed of the episode seeds (disjoint from demo seeds for any seed)."""
-    noise: str = "fixed"
-    """Policy sampling noise: fixed (deterministic, LLMD for free) or parallel."""
-    thresholds: Path | None = None
-    """Calibrated thresholds: adds FAIL's alarms to every step."""
-    v_min: float = 1e-3
-    ema: float = 0.9
-    backend: str = "process"
-    """Where the workers run: process (local subprocesses) or ray (Ray actors, local or a
-    cluster; needs `pip install -e '.[distributed]'`)."""
-    ray_address: str | None = None
-    """With --backend ray: address of a running Ray cluster (e.g. 10.0.0.1:6379 or auto);
-    None starts a local Ray instance with --workers CPUs."""
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.v_min, (int, float)) and math.isfinite(self.v_min)) or (
-            self.v_min <= 0
-        ):
-            raise ValueError(f"v_min must be a positive number (metres), got {self.v_min!r}")
-        if not 0.0 <= self.ema < 1.0:
-            raise ValueError(f"ema (ACC's smoothing factor) must lie in [0, 1), got {self.ema!r}")
-        if self.episodes < 1 or self.workers < 1:
-            raise ValueError(
-                f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}"
-            )
-        if self.backend not in BACKENDS:
-            raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
-        if self.ray_address is not None and self.backend != "ray":
-            raise ValueError(
-                f"ray_address={self.ray_address!r} needs backend='ray', got {self.backend!r}"
-            )
-        if self.noise not in ("fixed", "parallel"):
-            raise ValueError(
-                f"noise must be 'fixed' or 'parallel' (reproducible), got {self.noise!r}"
-            )
 
 
 @dataclass
@@ -319,7 +266,7 @@ def collection_meta(
 
 def acc_settings(cfg: CollectConfig, chunk_length: int) -> dict[str, Any]:
     """The ACC settings scores (and so thresholds) depend on."""
-    return {"chunk_length": chunk_length, "v_min": cfg.v_min, "ema": cfg.ema}
+    return {"chunk_length": chunk_length, "v_min": cfg.v_min, "ema": cfg.acc_ema}
 
 
 def threshold_binding(episode_meta: dict[str, str]) -> dict[str, Any]:
@@ -399,7 +346,7 @@ def _collect(
         "fingerprint": fingerprint,
         "thresholds": thresholds,
         "v_min": cfg.v_min,
-        "ema": cfg.ema,
+        "ema": cfg.acc_ema,
         "live": detectors("live"),
         "fail_members": fail_members(),
     }

@@ -1,21 +1,169 @@
-"""The pipeline's configuration: one validated dataclass, with named presets.
+"""The pipeline's configuration: nested, validated dataclasses, with named presets.
 
-``vlafail pipeline <preset> [--field value ...]`` starts from a preset and overrides fields
-on the command line; nothing in a config executes code.
+``vlafail pipeline <preset> [--group.field value ...]`` starts from a preset and overrides
+fields on the command line (``--acc.v-min 0.01``, ``--calibration.cp-alpha 0.1``); nothing in
+a config executes code. Each stage's cache key is derived from the sub-configs it reads, so a
+change reruns exactly the stages that depend on it. This module imports nothing heavy (the
+command line builds its help from it).
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from vlafail_rl.training.trainer import PolicyArch
+from vlafail_rl.training.config import PolicyArch
 
-__all__ = ["PRESETS", "PipelineConfig"]
+__all__ = [
+    "PRESETS",
+    "PRESET_DESCRIPTIONS",
+    "ACCSettings",
+    "BaselineSettings",
+    "CalibrationSettings",
+    "CollectSettings",
+    "DemoSettings",
+    "LLMDSettings",
+    "PipelineConfig",
+    "TrainSettings",
+    "preset",
+]
 
 BASELINE_NAMES = ("ace", "stac", "diff")
 """The paper's baselines, the default; any registered replay detector may be named."""
+
+
+def _positive(owner: str, **values: Any) -> None:
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f"{owner}.{name} must be a positive int, got {value!r}")
+
+
+@dataclass
+class DemoSettings:
+    """Motion-planned demonstrations (ignored with ``demo_root``)."""
+
+    num: int = 150
+    """Demonstrations per task."""
+    workers: int = 1
+    """Parallel simulator processes generating them."""
+
+    def __post_init__(self) -> None:
+        _positive("demos", num=self.num, workers=self.workers)
+
+
+@dataclass
+class TrainSettings:
+    """Fine-tuning the flow policy (ignored with ``ckpt_root``)."""
+
+    steps: int = 3000
+    batch_size: int = 128
+    lr: float = 3e-4
+    eval_episodes: int = 20
+    """Rollouts of the trainer's final ID-success evaluation."""
+    arch: PolicyArch = field(default_factory=PolicyArch)
+
+    def __post_init__(self) -> None:
+        _positive(
+            "train", steps=self.steps, batch_size=self.batch_size, eval_episodes=self.eval_episodes
+        )
+        if not self.lr > 0:
+            raise ValueError(f"train.lr must be positive, got {self.lr!r}")
+
+
+@dataclass
+class LLMDSettings:
+    """The LLMD statistics."""
+
+    lam: float = 1e-6
+    """Ridge lambda added to every covariance diagonal."""
+
+    def __post_init__(self) -> None:
+        if not self.lam >= 0:
+            raise ValueError(f"llmd.lam must be >= 0, got {self.lam!r}")
+
+
+@dataclass
+class ACCSettings:
+    """Action-chunk consistency."""
+
+    v_min: float = 1e-3
+    """Velocity floor (metres): a chunk's motion range below it counts as v_min."""
+    ema: float = 0.9
+    """Smoothing factor: the weight of the previous smoothed score (0: raw scores)."""
+    overlaps: tuple[int, ...] = (1, 2, 4)
+    """Overlap sizes O of the ablation (the default O = H - R is always included)."""
+
+    def __post_init__(self) -> None:
+        if not self.v_min > 0:
+            raise ValueError(f"acc.v_min must be a positive number (metres), got {self.v_min!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"acc.ema must lie in [0, 1), got {self.ema!r}")
+        if any(isinstance(o, bool) or not isinstance(o, int) or o < 1 for o in self.overlaps):
+            raise ValueError(f"acc.overlaps must be positive ints, got {self.overlaps!r}")
+
+
+@dataclass
+class CollectSettings:
+    """Scored rollouts: the calibration set and the test suites."""
+
+    calibration_rollouts: int = 120
+    """ID rollouts collected for calibration; their successful ones are the calibration set."""
+    test_episodes: int = 50
+    """Test rollouts per suite (ID and every OOD suite)."""
+    suites: tuple[str, ...] = ()
+    """Test suites (empty: id and every OOD suite of the task)."""
+    workers: int = 1
+    """Collector worker processes."""
+
+    def __post_init__(self) -> None:
+        _positive(
+            "collect",
+            calibration_rollouts=self.calibration_rollouts,
+            test_episodes=self.test_episodes,
+            workers=self.workers,
+        )
+
+
+@dataclass
+class CalibrationSettings:
+    """The constant conformal band."""
+
+    cp_alpha: float = 0.05
+    """Conformal significance level: the false-alarm rate bounded on successful episodes."""
+    sizes: tuple[int, ...] = (20, 100)
+    """Calibration-set sizes compared (the paper's two settings); the largest is the main one."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.cp_alpha < 1.0:
+            raise ValueError(f"calibration.cp_alpha must lie in (0, 1), got {self.cp_alpha!r}")
+        if not self.sizes or min(self.sizes) < 1:
+            raise ValueError(f"calibration.sizes must be positive ints, got {self.sizes!r}")
+
+
+@dataclass
+class BaselineSettings:
+    """The replay-scored detectors."""
+
+    detectors: tuple[str, ...] = BASELINE_NAMES
+    """Replay detectors to score (the paper's ACE, STAC, Diff; any registered replay detector;
+    empty for none)."""
+    samples: int = 32
+    """Policy samples per step (the paper: 32)."""
+    ace_alpha: float = 0.1
+    """ACE's grid cell-size factor."""
+
+    def __post_init__(self) -> None:
+        from vlafail_rl.detectors.registry import detector_names
+
+        valid = detector_names("replay")
+        unknown = sorted(set(self.detectors) - set(valid))
+        if unknown:
+            raise ValueError(
+                f"unknown baselines.detectors {unknown}; valid: {', '.join(valid)} (or none)"
+            )
+        if self.samples < 2 and self.detectors:
+            raise ValueError(f"baselines.samples must be >= 2, got {self.samples}")
 
 
 @dataclass
@@ -30,136 +178,78 @@ class PipelineConfig:
     """Tasks to run (state observations)."""
     run_dir: Path = Path("runs/pipeline/default")
     """Where every stage writes its output (and its cache key)."""
-    demos: int = 150
-    """Motion-planned demonstrations per task."""
-    demo_workers: int = 1
-    """Parallel simulator processes generating demos."""
     demo_root: Path | None = None
     """Use the existing datasets <demo_root>/<task> (from `vlafail demos`) instead of generating."""
     ckpt_root: Path | None = None
     """Use the existing checkpoints <ckpt_root>/<task>/checkpoint instead of training."""
-    train_steps: int = 3000
-    batch_size: int = 128
-    lr: float = 3e-4
-    arch: PolicyArch = field(default_factory=PolicyArch)
-    train_eval_episodes: int = 20
-    """Rollouts of the trainer's final ID-success evaluation."""
-    calibration_rollouts: int = 120
-    """ID rollouts collected for calibration; their successful ones are the calibration set."""
-    calibration_sizes: tuple[int, ...] = (20, 100)
-    """Calibration-set sizes compared (the paper's two settings); the largest is the main one."""
-    test_episodes: int = 50
-    """Test rollouts per suite (ID and every OOD suite)."""
-    suites: tuple[str, ...] = ()
-    """Test suites (empty: id and every OOD suite of the task)."""
-    workers: int = 1
-    """Collector worker processes."""
-    baselines: tuple[str, ...] = BASELINE_NAMES
-    """Replay-scored detectors (the paper's baselines ACE, STAC, Diff; any registered replay
-    detector)."""
-    samples: int = 32
-    """Policy samples per step for the baselines (the paper: 32)."""
-    ace_alpha: float = 0.1
-    seeds: int = 1
-    """Repeats of the seed-dependent stages (LLMD's a0*, baseline sampling) on the same rollouts."""
-    alpha: float = 0.05
-    """Conformal significance level."""
-    ablations: bool = True
-    """Token-wise vs global LLMD, ACC without velocity normalisation, ACC vs overlap size."""
-    overlaps: tuple[int, ...] = (1, 2, 4)
-    """ACC overlap sizes O for the ablation (the default O = H - R is always included)."""
-    lam: float = 1e-6
-    v_min: float = 1e-3
-    ema: float = 0.9
     seed: int = 0
     """Base seed: training, demo seeds, rollout seeds."""
-    wandb_mode: str = "offline"
+    seeds: int = 1
+    """Repeats of the seed-dependent stages (LLMD's a0*, baseline sampling) on the same rollouts."""
+    ablations: bool = True
+    """Token-wise vs global LLMD, ACC without velocity normalisation, ACC vs overlap size."""
+    wandb_mode: Literal["offline", "online", "disabled"] = "offline"
     """Weights & Biases: offline (default; the sync command is printed), online or disabled."""
     figures: bool = True
     """Render the report's PNG figures (matplotlib)."""
+    demos: DemoSettings = field(default_factory=DemoSettings)
+    train: TrainSettings = field(default_factory=TrainSettings)
+    llmd: LLMDSettings = field(default_factory=LLMDSettings)
+    acc: ACCSettings = field(default_factory=ACCSettings)
+    collect: CollectSettings = field(default_factory=CollectSettings)
+    calibration: CalibrationSettings = field(default_factory=CalibrationSettings)
+    baselines: BaselineSettings = field(default_factory=BaselineSettings)
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
         if not self.tasks:
             raise ValueError("tasks names no task")
-        positive = (
-            "demos",
-            "demo_workers",
-            "train_steps",
-            "batch_size",
-            "train_eval_episodes",
-            "calibration_rollouts",
-            "test_episodes",
-            "workers",
-            "samples",
-            "seeds",
-        )
-        for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if self.samples < 2 and {"ace", "stac"} & set(self.baselines):
-            raise ValueError(f"ACE and STAC need samples >= 2, got {self.samples}")
-        if not self.calibration_sizes or min(self.calibration_sizes) < 1:
-            raise ValueError(
-                f"calibration_sizes must be positive ints, got {self.calibration_sizes!r}"
-            )
-        from vlafail_rl.detectors import detector_names
-
-        valid = detector_names("replay")
-        unknown = sorted(set(self.baselines) - set(valid))
-        if unknown:
-            raise ValueError(f"unknown baselines {unknown}; valid: {', '.join(valid)} (or none)")
-        if not 0.0 < self.alpha < 1.0:
-            raise ValueError(f"alpha must lie in (0, 1), got {self.alpha!r}")
+        _positive("pipeline", seeds=self.seeds)
         from vlafail_rl.calibration import min_calibration_size
 
-        need = min_calibration_size(self.alpha)
+        need = min_calibration_size(self.calibration.cp_alpha)
         for name, n in (
-            ("calibration_sizes", max(self.calibration_sizes)),
-            ("calibration_rollouts", self.calibration_rollouts),
+            ("calibration.sizes", max(self.calibration.sizes)),
+            ("collect.calibration_rollouts", self.collect.calibration_rollouts),
         ):
             if n < need:
                 raise ValueError(
                     f"{name} allows at most {n} calibration episodes, but conformal thresholds "
-                    f"at alpha={self.alpha} need at least {need} successful ones (with fewer "
-                    f"they are infinite and FAIL never alarms): raise {name} or alpha"
+                    f"at cp_alpha={self.calibration.cp_alpha} need at least {need} successful "
+                    f"ones (with fewer they are infinite and FAIL never alarms): raise {name} "
+                    "or calibration.cp_alpha"
                 )
-        if self.wandb_mode not in ("offline", "online", "disabled"):
-            raise ValueError(
-                f"wandb_mode must be offline, online or disabled, got {self.wandb_mode!r}"
-            )
-        if any(o < 1 for o in self.overlaps):
-            raise ValueError(f"overlaps must be positive ints, got {self.overlaps!r}")
-        from vlafail_rl.envs import get_suite, get_task
+        from vlafail_rl.envs.registry import get_suite, get_task
 
         for task in self.tasks:
             get_task(task)
-            for suite in self.suites:
+            for suite in self.collect.suites:
                 get_suite(task, suite)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
+PRESET_DESCRIPTIONS = {
+    "quick": "what `make demo` runs: PickCube end to end in minutes on a 2-core machine",
+    "default": "paper-style settings on one task (3000 training steps, 120 calibration "
+    "rollouts, 50 test rollouts per suite)",
+    "full": "the six-task benchmark of docs/results.md (3 seeds)",
+}
+
 PRESETS: dict[str, PipelineConfig] = {
-    # The paper-style run: defaults everywhere.
-    "default": PipelineConfig(),
     # `make demo`: PickCube end to end in minutes on a 2-core machine.
     "quick": PipelineConfig(
         run_dir=Path("runs/pipeline/quick"),
         # 40 demos / 1500 steps gave 10% ID success (too few successes to calibrate);
         # 150 / 3000 gives 86%. 100 / 2500 keeps the run within minutes.
-        demos=100,
-        demo_workers=2,
-        train_steps=2500,
-        train_eval_episodes=10,
-        calibration_rollouts=30,
-        calibration_sizes=(20,),
-        test_episodes=10,
-        workers=2,
-        samples=32,
+        demos=DemoSettings(num=100, workers=2),
+        train=TrainSettings(steps=2500, eval_episodes=10),
+        collect=CollectSettings(calibration_rollouts=30, test_episodes=10, workers=2),
+        calibration=CalibrationSettings(sizes=(20,)),
     ),
+    # The paper-style run: defaults everywhere.
+    "default": PipelineConfig(),
     # The full benchmark of docs/results.md: all six tasks, three seeds. Sized for about an
     # hour of a 2-core machine: 60 calibration rollouts (settings n = 20 and 50 rather than
     # the paper's 20 and 100: the baselines' 32-sample replay dominates the cost) and 12 test
@@ -175,10 +265,8 @@ PRESETS: dict[str, PipelineConfig] = {
         ),
         run_dir=Path("runs/pipeline/full"),
         seeds=3,
-        calibration_rollouts=60,
-        calibration_sizes=(20, 50),
-        test_episodes=12,
-        workers=2,
+        collect=CollectSettings(calibration_rollouts=60, test_episodes=12, workers=2),
+        calibration=CalibrationSettings(sizes=(20, 50)),
     ),
 }
 

@@ -103,8 +103,8 @@ def evaluate_stage(
 
     inputs = {
         "scores": [s["key"] for s in scores],
-        "alpha": cfg.alpha,
-        "calibration_sizes": list(cfg.calibration_sizes),
+        "alpha": cfg.calibration.cp_alpha,
+        "calibration_sizes": list(cfg.calibration.sizes),
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -121,7 +121,11 @@ def evaluate_stage(
                 )
             seeds.append(
                 evaluate_scores(
-                    ts.calibration, ts.test, ts.failed, cfg.alpha, cfg.calibration_sizes
+                    ts.calibration,
+                    ts.test,
+                    ts.failed,
+                    cfg.calibration.cp_alpha,
+                    cfg.calibration.sizes,
                 )
             )
         suites: dict[str, dict[str, float]] = {}

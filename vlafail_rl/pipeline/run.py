@@ -131,7 +131,7 @@ def _stages(cfg: PipelineConfig) -> tuple[list[dict[str, Any]], dict[str, Any], 
     inputs = {
         "metrics": [r["metrics"]["key"] for r in runs],
         "figures": cfg.figures,
-        "alpha": cfg.alpha,
+        "alpha": cfg.calibration.cp_alpha,
         "overhead": overhead.read_text() if overhead.is_file() else None,
     }
 

@@ -32,7 +32,7 @@ logger = logging.getLogger(__name__)
 def _suites(cfg: PipelineConfig, task: str) -> list[str]:
     from vlafail_rl.envs import list_suites
 
-    return list(cfg.suites) if cfg.suites else list_suites(task)
+    return list(cfg.collect.suites) if cfg.collect.suites else list_suites(task)
 
 
 def _suite_seed(base: int, suite: str) -> int:
@@ -48,9 +48,9 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
     if cfg.demo_root is not None:
         path = Path(cfg.demo_root) / task
         _, doc = load_dataset(path)
-        if doc["num_episodes"] < cfg.demos:
+        if doc["num_episodes"] < cfg.demos.num:
             raise ValueError(
-                f"{path} holds {doc['num_episodes']} demos, fewer than demos={cfg.demos}"
+                f"{path} holds {doc['num_episodes']} demos, fewer than demos={cfg.demos.num}"
             )
         inputs = {"external": str(path), "dataset": file_digest(path / "dataset.json")}
         # the dataset where it is now (its digest is in the key), absolute
@@ -59,11 +59,13 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
 
     def make(d: Path) -> dict[str, Any]:
         out = generate_demos(
-            DemoConfig(task=task, num=cfg.demos, out_dir=d / "dataset", workers=cfg.demo_workers)
+            DemoConfig(
+                task=task, num=cfg.demos.num, out_dir=d / "dataset", workers=cfg.demos.workers
+            )
         )
         return {"path": str(out), "dataset": file_digest(out / "dataset.json")}
 
-    return cache.run("demos", {"task": task, "num": cfg.demos}, make)
+    return cache.run("demos", {"task": task, "num": cfg.demos.num}, make)
 
 
 def _train_stage(
@@ -89,11 +91,11 @@ def _train_stage(
     inputs = {
         "task": task,
         "demos": demos["key"],
-        "steps": cfg.train_steps,
-        "batch_size": cfg.batch_size,
-        "lr": cfg.lr,
-        "arch": cfg.arch,
-        "eval_episodes": cfg.train_eval_episodes,
+        "steps": cfg.train.steps,
+        "batch_size": cfg.train.batch_size,
+        "lr": cfg.train.lr,
+        "arch": cfg.train.arch,
+        "eval_episodes": cfg.train.eval_episodes,
         "seed": cfg.seed,
     }
 
@@ -106,11 +108,11 @@ def _train_stage(
                 task=task,
                 data=Path(demos["path"]),
                 out=d,
-                steps=cfg.train_steps,
-                batch_size=cfg.batch_size,
-                lr=cfg.lr,
-                arch=cfg.arch,
-                eval_episodes=cfg.train_eval_episodes,
+                steps=cfg.train.steps,
+                batch_size=cfg.train.batch_size,
+                lr=cfg.train.lr,
+                arch=cfg.train.arch,
+                eval_episodes=cfg.train.eval_episodes,
                 seed=cfg.seed,
                 wandb=cfg.wandb_mode != "disabled",
                 wandb_mode=cfg.wandb_mode,
@@ -145,7 +147,7 @@ def _llmd_stage(
                 policy,
                 obs,
                 meta["fingerprint"],
-                cfg.lam,
+                cfg.llmd.lam,
                 token_wise,
                 progress=True,
                 noise_seed=seed,
@@ -155,7 +157,7 @@ def _llmd_stage(
 
         return make
 
-    base = {"train": trained["key"], "demos": demos["key"], "lam": cfg.lam}
+    base = {"train": trained["key"], "demos": demos["key"], "lam": cfg.llmd.lam}
     out = {
         f"seed{s}": cache.run(
             f"llmd-seed{s}", {**base, "noise_offset": s, "token_wise": True}, fit(s, True)
@@ -191,8 +193,8 @@ def _collect_stage(
         "train": trained["key"],
         "stats": llmd["seed0"]["key"],
         "thresholds": None if thresholds is None else thresholds["key"],
-        "v_min": cfg.v_min,
-        "ema": cfg.ema,
+        "v_min": cfg.acc.v_min,
+        "ema": cfg.acc.ema,
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -204,11 +206,11 @@ def _collect_stage(
                 suite=suite,
                 episodes=episodes,
                 out=d,
-                workers=cfg.workers,
+                workers=cfg.collect.workers,
                 seed=base_seed,
                 thresholds=None if thresholds is None else Path(thresholds["path"]),
-                v_min=cfg.v_min,
-                ema=cfg.ema,
+                v_min=cfg.acc.v_min,
+                acc_ema=cfg.acc.ema,
             )
         )
         return {"path": str(d), "suite": suite}
@@ -220,27 +222,31 @@ def _calibration_episodes(cfg: PipelineConfig, path: str | Path) -> list[Any]:
     from vlafail_rl.data.rollouts import load_rollouts
 
     good = [e for e in load_rollouts(path) if e.success]
-    return good[: max(cfg.calibration_sizes)]
+    return good[: max(cfg.calibration.sizes)]
 
 
 def _thresholds_stage(
     cfg: PipelineConfig, calib: dict[str, Any], cache: StageCache
 ) -> dict[str, Any]:
-    """Cached: conformal thresholds of LLMD and ACC (FAIL's members) at ``cfg.alpha``.
+    """Cached: conformal thresholds of every live detector at ``calibration.cp_alpha``.
 
     Raises:
         RuntimeError: if the successful calibration episodes are too few for a finite
-            threshold at ``cfg.alpha`` (FAIL would never alarm), giving how many were found
-            and how many are needed.
+            threshold at that level (FAIL would never alarm), giving how many were found and
+            how many are needed.
     """
     from vlafail_rl.calibration import min_calibration_size
     from vlafail_rl.data.rollouts import calibrate_rollouts
 
-    inputs = {"calibration": calib["key"], "alpha": cfg.alpha, "n": max(cfg.calibration_sizes)}
+    inputs = {
+        "calibration": calib["key"],
+        "alpha": cfg.calibration.cp_alpha,
+        "n": max(cfg.calibration.sizes),
+    }
 
     def make(d: Path) -> dict[str, Any]:
         good = _calibration_episodes(cfg, calib["path"])
-        need = min_calibration_size(cfg.alpha)
+        need = min_calibration_size(cfg.calibration.cp_alpha)
         if len(good) < need:
             why = (
                 "the policy never succeeds in distribution (train longer?)"
@@ -249,12 +255,12 @@ def _thresholds_stage(
             )
             raise RuntimeError(
                 f"{len(good)} successful calibration rollouts in {calib['path']} (of "
-                f"calibration_rollouts={cfg.calibration_rollouts}); conformal thresholds at "
-                f"alpha={cfg.alpha} need at least {need}: {why}. Raise calibration_rollouts "
-                "(or alpha)"
+                f"collect.calibration_rollouts={cfg.collect.calibration_rollouts}); conformal "
+                f"thresholds at cp_alpha={cfg.calibration.cp_alpha} need at least {need}: {why}. "
+                "Raise collect.calibration_rollouts (or calibration.cp_alpha)"
             )
         # every live detector, bound to the checkpoint, LLMD statistics and ACC settings
-        ts = calibrate_rollouts(good, cfg.alpha, source=calib["path"])
+        ts = calibrate_rollouts(good, cfg.calibration.cp_alpha, source=calib["path"])
         path = ts.save(d / "thresholds.json")
         return {"path": str(path), "num_calibration": len(good)}
 
@@ -267,11 +273,11 @@ def _acc_variants(cfg: PipelineConfig, chunk_ee_pos: torch.Tensor, executed: int
     pos = chunk_ee_pos.double()
     horizon = pos.shape[-2]
     out = {
-        "acc_novnorm": acc_scores(pos, executed, alpha=cfg.ema, velocity_norm=False),
+        "acc_novnorm": acc_scores(pos, executed, alpha=cfg.acc.ema, velocity_norm=False),
     }
-    for o in sorted(set(cfg.overlaps)):
+    for o in sorted(set(cfg.acc.overlaps)):
         if o < horizon - executed:
-            out[f"acc_O{o}"] = acc_scores(pos, executed, o, cfg.v_min, cfg.ema)
+            out[f"acc_O{o}"] = acc_scores(pos, executed, o, cfg.acc.v_min, cfg.acc.ema)
     return out
 
 
@@ -293,16 +299,16 @@ def _scores_stage(
     inputs = {
         "seed": seed,
         "calibration": calib["key"],
-        "n_calibration": max(cfg.calibration_sizes),
+        "n_calibration": max(cfg.calibration.sizes),
         "tests": [t["key"] for t in tests],
         "llmd": llmd[f"seed{seed}"]["key"],
         "global": llmd["global"]["key"] if cfg.ablations and seed == 0 else None,
-        "baselines": list(cfg.baselines),
-        "samples": cfg.samples,
-        "ace_alpha": cfg.ace_alpha,
-        "overlaps": list(cfg.overlaps),
-        "v_min": cfg.v_min,
-        "ema": cfg.ema,
+        "baselines": list(cfg.baselines.detectors),
+        "samples": cfg.baselines.samples,
+        "ace_alpha": cfg.baselines.ace_alpha,
+        "overlaps": list(cfg.acc.overlaps),
+        "v_min": cfg.acc.v_min,
+        "ema": cfg.acc.ema,
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -318,11 +324,11 @@ def _scores_stage(
         for t in tests:
             splits += [("test", e) for e in load_rollouts(t["path"])]
         cell = None
-        if "ace" in cfg.baselines:
+        if "ace" in cfg.baselines.detectors:
             chunks = torch.cat(
                 [e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in calib_eps]
             )
-            cell = ace_cell_size(chunks, cfg.ace_alpha)
+            cell = ace_cell_size(chunks, cfg.baselines.ace_alpha)
         per_episode: list[dict[str, torch.Tensor]] = []
         meta: list[dict[str, Any]] = []
         r = policy.executed
@@ -338,9 +344,14 @@ def _scores_stage(
                 with torch.no_grad():
                     s["llmd_global"] = global_stats.score(policy.llmd_features(batch))
                 s.update(_acc_variants(cfg, e.steps["chunk_ee_pos"], r))
-            if cfg.baselines:
+            if cfg.baselines.detectors:
                 rs = replay_scores(
-                    policy, e, tuple(cfg.baselines), cfg.samples, cell, 1_000_003 * seed + k
+                    policy,
+                    e,
+                    tuple(cfg.baselines.detectors),
+                    cfg.baselines.samples,
+                    cell,
+                    1_000_003 * seed + k,
                 )
                 s.update({name: v.reshape(-1) for name, v in rs.items()})
             per_episode.append(s)
@@ -372,7 +383,7 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
         task,
         "rollouts-calibration",
         "id",
-        cfg.calibration_rollouts,
+        cfg.collect.calibration_rollouts,
         1000 * cfg.seed + 1,
         trained,
         llmd,
@@ -387,7 +398,7 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
                 task,
                 f"rollouts-test-{suite}",
                 suite,
-                cfg.test_episodes,
+                cfg.collect.test_episodes,
                 _suite_seed(cfg.seed, suite),
                 trained,
                 llmd,

@@ -20,14 +20,13 @@ import json
 import logging
 import math
 import time
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import asdict
 from typing import Any
 
 import torch
 from tqdm.auto import tqdm
 
-from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir
+from vlafail_rl._io import OutputLock, atomic_write_text
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.policies import (
     ChunkedFlowPolicy,
@@ -41,89 +40,9 @@ from vlafail_rl.training.evaluate import evaluate_success
 
 __all__ = ["PolicyArch", "TrainConfig", "train"]
 
+from vlafail_rl.training.config import PolicyArch, TrainConfig
+
 logger = logging.getLogger(__name__)
-
-
-@dataclass
-class PolicyArch:
-    """Architecture of a policy trained from scratch (ignored with ``init_from``).
-
-    The fields are :class:`~vlafail_rl.policies.FlowPolicyConfig`'s, less the sizes the data
-    fixes (``obs_dim``, ``action_dim``); they are repeated here so the CLI can show them.
-    """
-
-    chunk_length: int = 16
-    """H, actions per chunk."""
-    executed: int = 8
-    """R, actions executed per query."""
-    width: int = 128
-    """Transformer width F (the LLMD feature dimension)."""
-    depth: int = 3
-    heads: int = 4
-    obs_tokens: int = 2
-    flow_steps: int = 10
-    """Euler steps when sampling."""
-    time_sampling: str = "uniform"
-    noise_seed: int = 0
-    """Seed of the fixed prior noise a0*."""
-
-
-@dataclass
-class TrainConfig:
-    """Fine-tune or train a chunked flow-matching policy on motion-planned demonstrations."""
-
-    task: str = "PickCube"
-    """Task the demos are of (also used for evaluation rollouts)."""
-    data: Path = Path("data/demos/PickCube")
-    """Demo dataset directory (from `vlafail demos`)."""
-    out: Path = Path("runs/train/PickCube")
-    """Run directory: checkpoints, logs."""
-    init_from: Path | None = None
-    """Checkpoint to fine-tune from (its architecture and normaliser are kept)."""
-    steps: int = 3000
-    batch_size: int = 128
-    lr: float = 3e-4
-    weight_decay: float = 1e-4
-    warmup: int = 200
-    grad_clip: float = 1.0
-    ema: float = 0.995
-    """EMA decay of the evaluated/saved weights (0 disables)."""
-    seed: int = 0
-    eval_every: int = 0
-    """Evaluate ID success every this many steps (0: only at the end)."""
-    eval_episodes: int = 20
-    log_every: int = 50
-    wandb: bool = True
-    """Log to Weights & Biases (offline unless wandb_mode="online")."""
-    wandb_mode: str = "offline"
-    wandb_group: str | None = None
-    """W&B run group (the pipeline: its run folder, resolved)."""
-    wandb_name: str | None = None
-    """W&B run name (default: train-<task>)."""
-    wandb_tags: tuple[str, ...] = ()
-    """W&B run tags."""
-    arch: PolicyArch = field(default_factory=PolicyArch)
-    threads: int = 0
-    """torch threads (0: leave torch's default)."""
-
-    def __post_init__(self) -> None:
-        for name in ("steps", "batch_size", "log_every", "eval_episodes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if not 0 <= self.ema < 1:
-            raise ValueError(f"ema must lie in [0, 1), got {self.ema}")
-        if self.wandb_mode not in ("offline", "online", "disabled"):
-            raise ValueError(
-                f"wandb_mode must be offline, online or disabled, got {self.wandb_mode!r}"
-            )
-        check_output_dir(self.out, "--out")
-        if self.init_from is not None:
-            src, out = Path(self.init_from).resolve(), Path(self.out).resolve()
-            if out == src or out in src.parents:
-                raise ValueError(
-                    f"--init-from {self.init_from} lies inside --out {self.out}, whose "
-                    "checkpoint training replaces: choose another --out"
-                )
 
 
 def _lr_at(step: int, cfg: TrainConfig) -> float:
@@ -253,7 +172,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         raise ValueError(f"{cfg.data} holds {doc['task']} demos, not {cfg.task}")
     policy = _build_policy(cfg, data, doc)
     windows = ChunkWindows(data, policy.config.chunk_length)
-    ema = copy.deepcopy(policy).eval() if cfg.ema else policy
+    ema = copy.deepcopy(policy).eval() if cfg.weight_ema else policy
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -271,10 +190,10 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
         opt.step()
-        if cfg.ema:
+        if cfg.weight_ema:
             with torch.no_grad():
                 for pe, p in zip(ema.parameters(), policy.parameters(), strict=True):
-                    pe.lerp_(p, 1 - cfg.ema)
+                    pe.lerp_(p, 1 - cfg.weight_ema)
         running = logs["loss"] if running is None else 0.98 * running + 0.02 * logs["loss"]
         if step % cfg.log_every == 0 or step == cfg.steps - 1:
             bar.set_postfix(loss=f"{running:.4f}")

@@ -1,0 +1,143 @@
+"""The data layer's configs: what to generate and what to collect.
+
+Plain validated dataclasses with no heavy imports, so that the command line can build its
+help without loading torch or the simulator; the modules that do the work re-export them.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+__all__ = ["BACKENDS", "OBS_MODES", "CollectConfig", "DemoConfig"]
+
+BACKENDS = ("process", "ray")
+RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
+OBS_MODES = ("state", "rgb")
+CAMERA_SIZE = 128
+"""Side of the ManiSkill task cameras (``base_camera``) that ``rgb`` observations read."""
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """What to generate.
+
+    Args:
+        task: task name.
+        num: successful demos wanted.
+        out_dir: dataset directory (episodes/, data/, dataset.json).
+        control_mode: the policy's control mode; defaults to the task's.
+        episode_length: padded length T in control steps; defaults to the task's.
+        start_seed: first seed tried; seeds are tried in increasing order.
+        max_seeds: give up after trying this many seeds (None: 20 x ``num``).
+        workers: parallel processes (each runs its own simulator).
+        obs_mode: ``"state"`` or ``"rgb"`` (also store every step's camera image as
+            ``pixels``; the state vector is then the one ``ManiSkillEnv(obs_mode="rgb")``
+            writes, without object poses).
+        image_size: with ``"rgb"``, the stored image side: the 128 x 128 camera image is
+            area-downsampled to it (0 keeps the camera's 128; must be a multiple of 8, as the
+            policy's image encoder requires). Ignored with ``"state"``.
+    """
+
+    task: str = "PickCube"
+    num: int = 10
+    out_dir: Path = Path("data/demos/PickCube")
+    control_mode: str | None = None
+    episode_length: int | None = None
+    start_seed: int = 0
+    max_seeds: int | None = None
+    workers: int = 1
+    obs_mode: Literal["state", "rgb"] = "state"
+    image_size: int = 64
+
+    def __post_init__(self) -> None:
+        from vlafail_rl.envs.registry import get_task
+
+        get_task(self.task)  # a clear error naming the valid tasks
+        if self.num < 1:
+            raise ValueError(f"num must be >= 1, got {self.num}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.start_seed < 0:
+            raise ValueError(f"start_seed must be >= 0, got {self.start_seed}")
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+        _check_image_size(self.image_size)
+
+    @property
+    def stored_image_size(self) -> int:
+        """The side of the stored images (0 for state demos)."""
+        if self.obs_mode != "rgb":
+            return 0
+        return self.image_size or CAMERA_SIZE
+
+
+def _check_image_size(image_size: int) -> None:
+    if (
+        isinstance(image_size, bool)
+        or not isinstance(image_size, int)
+        or image_size < 0
+        or image_size % 8
+        or image_size > CAMERA_SIZE
+    ):
+        raise ValueError(
+            f"image_size must be 0 (the camera's {CAMERA_SIZE}) or a multiple of 8 up to "
+            f"{CAMERA_SIZE}, got {image_size!r}"
+        )
+
+
+@dataclass
+class CollectConfig:
+    """Collect scored rollouts (LLMD, ACC, FAIL per step) of a policy on a task suite."""
+
+    ckpt: Path
+    """Policy checkpoint."""
+    stats: Path
+    """LLMD statistics of that checkpoint."""
+    task: str = "PickCube"
+    suite: str = "id"
+    episodes: int = 20
+    out: Path = Path("runs/rollouts/PickCube-id")
+    workers: int = 1
+    seed: int = 0
+    """Base seed of the episode seeds (disjoint from demo seeds for any seed)."""
+    noise: Literal["fixed", "parallel"] = "fixed"
+    """Policy sampling noise: fixed (deterministic, LLMD for free) or parallel."""
+    thresholds: Path | None = None
+    """Calibrated thresholds: adds FAIL's alarms to every step."""
+    v_min: float = 1e-3
+    """ACC's velocity floor (metres): below it, a chunk's motion range counts as this."""
+    acc_ema: float = 0.9
+    """ACC's smoothing factor (the EMA weight of the previous score; 0: raw scores)."""
+    backend: Literal["process", "ray"] = "process"
+    """Where the workers run: process (local subprocesses) or ray (Ray actors, local or a
+    cluster; needs `pip install -e '.[distributed]'`)."""
+    ray_address: str | None = None
+    """With --backend ray: address of a running Ray cluster (e.g. 10.0.0.1:6379 or auto);
+    None starts a local Ray instance with --workers CPUs."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.v_min, (int, float)) and math.isfinite(self.v_min)) or (
+            self.v_min <= 0
+        ):
+            raise ValueError(f"v_min must be a positive number (metres), got {self.v_min!r}")
+        if not 0.0 <= self.acc_ema < 1.0:
+            raise ValueError(
+                f"acc_ema (ACC's smoothing factor) must lie in [0, 1), got {self.acc_ema!r}"
+            )
+        if self.episodes < 1 or self.workers < 1:
+            raise ValueError(
+                f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}"
+            )
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
+        if self.ray_address is not None and self.backend != "ray":
+            raise ValueError(
+                f"ray_address={self.ray_address!r} needs backend='ray', got {self.backend!r}"
+            )
+        if self.noise not in ("fixed", "parallel"):
+            raise ValueError(
+                f"noise must be 'fixed' or 'parallel' (reproducible), got {self.noise!r}"
+            )

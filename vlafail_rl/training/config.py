@@ -1,0 +1,96 @@
+"""The trainer's config: plain validated dataclasses with no heavy imports (the command line
+builds its help from them without loading torch); :mod:`vlafail_rl.training.trainer`
+re-exports them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+__all__ = ["PolicyArch", "TrainConfig"]
+
+
+@dataclass
+class PolicyArch:
+    """Architecture of a policy trained from scratch (ignored with ``init_from``).
+
+    The fields are :class:`~vlafail_rl.policies.FlowPolicyConfig`'s, less the sizes the data
+    fixes (``obs_dim``, ``action_dim``); they are repeated here so the CLI can show them.
+    """
+
+    chunk_length: int = 16
+    """H, actions per chunk."""
+    executed: int = 8
+    """R, actions executed per query."""
+    width: int = 128
+    """Transformer width F (the LLMD feature dimension)."""
+    depth: int = 3
+    heads: int = 4
+    obs_tokens: int = 2
+    flow_steps: int = 10
+    """Euler steps when sampling."""
+    time_sampling: Literal["uniform", "beta"] = "uniform"
+    noise_seed: int = 0
+    """Seed of the fixed prior noise a0*."""
+
+
+@dataclass
+class TrainConfig:
+    """Fine-tune or train a chunked flow-matching policy on motion-planned demonstrations."""
+
+    task: str = "PickCube"
+    """Task the demos are of (also used for evaluation rollouts)."""
+    data: Path = Path("data/demos/PickCube")
+    """Demo dataset directory (from `vlafail demos`)."""
+    out: Path = Path("runs/train/PickCube")
+    """Run directory: checkpoints, logs."""
+    init_from: Path | None = None
+    """Checkpoint to fine-tune from (its architecture and normaliser are kept)."""
+    steps: int = 3000
+    batch_size: int = 128
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup: int = 200
+    grad_clip: float = 1.0
+    weight_ema: float = 0.995
+    """Decay of the exponential moving average of the weights that is evaluated and saved
+    (0 disables)."""
+    seed: int = 0
+    eval_every: int = 0
+    """Evaluate ID success every this many steps (0: only at the end)."""
+    eval_episodes: int = 20
+    log_every: int = 50
+    wandb: bool = True
+    """Log to Weights & Biases (offline unless wandb_mode="online")."""
+    wandb_mode: Literal["offline", "online", "disabled"] = "offline"
+    wandb_group: str | None = None
+    """W&B run group (the pipeline: its run folder, resolved)."""
+    wandb_name: str | None = None
+    """W&B run name (default: train-<task>)."""
+    wandb_tags: tuple[str, ...] = ()
+    """W&B run tags."""
+    arch: PolicyArch = field(default_factory=PolicyArch)
+    threads: int = 0
+    """torch threads (0: leave torch's default)."""
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "log_every", "eval_episodes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 <= self.weight_ema < 1:
+            raise ValueError(f"weight_ema must lie in [0, 1), got {self.weight_ema}")
+        if self.wandb_mode not in ("offline", "online", "disabled"):
+            raise ValueError(
+                f"wandb_mode must be offline, online or disabled, got {self.wandb_mode!r}"
+            )
+        from vlafail_rl._io import check_output_dir
+
+        check_output_dir(self.out, "--out")
+        if self.init_from is not None:
+            src, out = Path(self.init_from).resolve(), Path(self.out).resolve()
+            if out == src or out in src.parents:
+                raise ValueError(
+                    f"--init-from {self.init_from} lies inside --out {self.out}, whose "
+                    "checkpoint training replaces: choose another --out"
+                )
