@@ -304,3 +304,24 @@ def test_train_mlp_flow_learns_is_seeded_and_writes_the_ckpt_root_layout(tmp_pat
     assert s3["fingerprint"] != s1["fingerprint"]
     with pytest.raises(ValueError, match="steps and batch_size must be >= 1"):
         train_mlp_flow(data, tmp_path / "d", steps=0)
+
+
+def test_the_runnable_examples_of_docs_policies_run(tmp_path, monkeypatch):
+    """docs/policies.md runs as written (the LeRobot / openpi recipes, marked untested, are only
+    compiled: neither library is a dependency)."""
+    import re
+    import tempfile
+    from pathlib import Path
+
+    doc = Path(__file__).resolve().parents[2] / "docs" / "policies.md"
+    blocks = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
+    monkeypatch.setattr(tempfile, "mkdtemp", lambda *a, **k: str(tmp_path))
+    namespace: dict = {}
+    ran = 0
+    for block in blocks:
+        code = compile(block, str(doc), "exec")
+        if not block.startswith("# Untested here"):
+            exec(code, namespace)
+            ran += 1
+    assert ran == 2 and len(blocks) == 4
+    assert (tmp_path / "PushCube" / "checkpoint" / "config.json").is_file()
