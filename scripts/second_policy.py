@@ -13,7 +13,8 @@ call for your own policy's: anything whose checkpoint format is registered
 Usage::
 
     .venv/bin/python scripts/second_policy.py --task PushCube --demos 100 --steps 2000
-    .venv/bin/python scripts/second_policy.py --demo-root runs/demos --task PickCube
+    .venv/bin/python scripts/second_policy.py --demo-root runs/demos --task PickCube \
+        --collect.calibration-rollouts 60 --calibration.cp-alpha 0.1 --baselines.samples 16
 
 Everything lands in ``--out``: ``demos/<task>`` (unless ``--demo-root``),
 ``policies/<task>/{checkpoint,summary.json}`` and ``pipeline/`` (the pipeline's run folder:
@@ -26,9 +27,9 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import tyro
@@ -36,6 +37,14 @@ import tyro
 from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
+from vlafail_rl.pipeline.config import (
+    ACCSettings,
+    BaselineSettings,
+    CalibrationSettings,
+    CollectSettings,
+    DemoSettings,
+    LLMDSettings,
+)
 from vlafail_rl.policies import PolicyActor, load_chunked_policy, train_mlp_flow
 from vlafail_rl.report.tables import main_tables
 
@@ -52,8 +61,8 @@ class Args:
     demos: int = 100
     """Demos generated (without --demo-root)."""
     demo_workers: int = 1
-    # --- the MLP flow policy
     steps: int = 2000
+    """Training steps of the MLP flow policy (AdamW, warm-up + cosine)."""
     batch_size: int = 256
     lr: float = 1e-3
     warmup: int = 100
@@ -69,21 +78,20 @@ class Args:
     """torch threads while training (0: torch's default)."""
     eval_episodes: int = 10
     """ID rollouts measuring the trained policy's success (0: skip; the report shows -)."""
-    # --- the pipeline, on the trained checkpoint
-    calibration_rollouts: int = 40
-    calibration_sizes: tuple[int, ...] = (20,)
-    alpha: float = 0.05
-    test_episodes: int = 20
-    suites: tuple[str, ...] = ()
-    """Test suites (empty: id and every OOD suite of the task)."""
-    baselines: tuple[str, ...] = ("ace", "stac", "diff")
-    samples: int = 32
+    collect: CollectSettings = field(
+        default_factory=lambda: CollectSettings(calibration_rollouts=40, test_episodes=20)
+    )
+    calibration: CalibrationSettings = field(
+        default_factory=lambda: CalibrationSettings(sizes=(20,))
+    )
+    baselines: BaselineSettings = field(default_factory=BaselineSettings)
+    llmd: LLMDSettings = field(default_factory=LLMDSettings)
+    acc: ACCSettings = field(default_factory=ACCSettings)
     seeds: int = 1
+    """Repeats of the seed-dependent stages (LLMD's a0*, baseline sampling)."""
     ablations: bool = True
-    overlaps: tuple[int, ...] = (1, 2, 4)
-    workers: int = 1
     figures: bool = True
-    wandb_mode: str = "offline"
+    wandb_mode: Literal["offline", "online", "disabled"] = "offline"
 
 
 def _policy_settings(args: Args, data: Path) -> dict[str, Any]:
@@ -177,23 +185,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = PipelineConfig(
         tasks=(args.task,),
         run_dir=args.out / "pipeline",
-        demos=doc["num_episodes"],
         demo_root=demo_root,
         ckpt_root=args.out / "policies",
-        calibration_rollouts=args.calibration_rollouts,
-        calibration_sizes=args.calibration_sizes,
-        alpha=args.alpha,
-        test_episodes=args.test_episodes,
-        suites=args.suites,
-        baselines=args.baselines,
-        samples=args.samples,
+        seed=args.seed,
         seeds=args.seeds,
         ablations=args.ablations,
-        overlaps=args.overlaps,
-        workers=args.workers,
         figures=args.figures,
         wandb_mode=args.wandb_mode,
-        seed=args.seed,
+        demos=DemoSettings(num=doc["num_episodes"]),
+        llmd=args.llmd,
+        acc=args.acc,
+        collect=args.collect,
+        calibration=args.calibration,
+        baselines=args.baselines,
     )
     result = run_pipeline(cfg)
     metrics = Path(result["runs"][0]["metrics"]["path"])

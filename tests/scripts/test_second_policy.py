@@ -21,7 +21,7 @@ SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "second_policy.py"
 
 # 12 demos and 400 steps give a PushCube policy that succeeds often in distribution (so
 # calibration has successes) but not always under the heavy-object suite (so the test set
-# holds failures); alpha 0.5 needs a single successful calibration episode.
+# holds failures); cp_alpha 0.5 needs a single successful calibration episode.
 TINY = [
     "--task", "PushCube",
     "--demos", "12",
@@ -29,14 +29,14 @@ TINY = [
     "--batch-size", "128",
     "--hidden", "256",
     "--eval-episodes", "2",
-    "--calibration-rollouts", "6",
-    "--calibration-sizes", "2", "5",
-    "--alpha", "0.5",
-    "--test-episodes", "3",
-    "--suites", "id", "heavy",
-    "--samples", "4",
+    "--collect.calibration-rollouts", "6",
+    "--collect.test-episodes", "3",
+    "--collect.suites", "id", "heavy",
+    "--calibration.sizes", "2", "5",
+    "--calibration.cp-alpha", "0.5",
+    "--baselines.samples", "4",
+    "--acc.overlaps", "2",
     "--seeds", "2",
-    "--overlaps", "2",
     "--wandb-mode", "disabled",
 ]  # fmt: skip
 
