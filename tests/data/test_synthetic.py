@@ -35,7 +35,7 @@ def test_failure_modes_move_the_signal_they_claim():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError, match="executed < horizon"):
-        SyntheticConfig(executed=16, horizon=16)
+    with pytest.raises(ValueError, match="executed < chunk_length"):
+        SyntheticConfig(executed=16, chunk_length=16)
     with pytest.raises(ValueError, match="failure_rate"):
         SyntheticConfig(failure_rate=1.0)

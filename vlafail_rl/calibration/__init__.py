@@ -5,13 +5,18 @@ See :mod:`vlafail_rl.calibration.conformal` for the definition and the Bonferron
 
 from __future__ import annotations
 
-from vlafail_rl.calibration.conformal import (
-    DetectorThreshold,
-    ThresholdSet,
-    calibrate,
-    conformal_rank,
-    conformal_threshold,
-    min_calibration_size,
+from vlafail_rl._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(
+    __name__,
+    {
+        "DetectorThreshold": "conformal",
+        "ThresholdSet": "conformal",
+        "calibrate": "conformal",
+        "conformal_rank": "conformal",
+        "conformal_threshold": "conformal",
+        "min_calibration_size": "conformal",
+    },
 )
 
 __all__ = [

@@ -25,8 +25,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from vlafail_rl._validation import as_episode_scores
-
 __all__ = [
     "DetectorThreshold",
     "ThresholdSet",
@@ -95,6 +93,8 @@ def conformal_threshold(calibration_scores: Any, alpha: float = 0.05) -> float:
         >>> conformal_threshold([[0.1], [0.2]], alpha=0.05)
         inf
     """
+    from vlafail_rl._validation import as_episode_scores  # imports torch: only when used
+
     episodes = as_episode_scores(calibration_scores, "calibration_scores")
     maxima = np.sort([float(e.max()) for e in episodes])
     k = conformal_rank(maxima.size, alpha)
@@ -346,6 +346,8 @@ def calibrate(
     missing = sorted(set(members) - set(calibration_scores))
     if missing:
         raise ValueError(f"FAIL members {missing} have no calibration scores")
+    from vlafail_rl._validation import as_episode_scores
+
     counts = {name: len(as_episode_scores(s, name)) for name, s in calibration_scores.items()}
     if len(set(counts.values())) > 1:
         raise ValueError(f"detectors were scored on different numbers of episodes: {counts}")

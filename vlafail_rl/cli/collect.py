@@ -6,17 +6,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from vlafail_rl._io import check_output_file
-from vlafail_rl.data.rollouts import (
-    CollectConfig,
-    calibrate_rollouts,
-    collect_rollouts,
-    load_rollouts,
-)
+from vlafail_rl.data.config import CollectConfig
 
 Collect = CollectConfig
 
 
 def main_collect(cmd: CollectConfig) -> None:
+    from vlafail_rl.data.rollouts import collect_rollouts, load_rollouts
+
     out = collect_rollouts(cmd)
     episodes = load_rollouts(out)
     ok = sum(e.success for e in episodes)
@@ -28,7 +25,7 @@ class Calibrate:
     """Conformal thresholds for LLMD, ACC and FAIL from successful ID calibration rollouts."""
 
     rollouts: Path
-    """A collection of the ID suite (from `vlafail collect --suite id`)."""
+    """A collection of the ID suite (from 'vlafail collect --suite id')."""
     out: Path | None = None
     """Thresholds file (default: <rollouts>/thresholds.json)."""
     cp_alpha: float = 0.05
@@ -41,6 +38,8 @@ class Calibrate:
             raise ValueError(f"--cp-alpha must lie in (0, 1), got {self.cp_alpha!r}")
 
     def run(self) -> Path:
+        from vlafail_rl.data.rollouts import calibrate_rollouts, load_rollouts
+
         out = check_output_file(self.out or self.rollouts / "thresholds.json", "--out")
         episodes = load_rollouts(self.rollouts)
         ts = calibrate_rollouts(episodes, self.cp_alpha, self.bonferroni, source=self.rollouts)
@@ -57,7 +56,7 @@ class Score:
     """Add baseline scores (ACE, STAC, Diff) to stored rollouts by replaying the policy."""
 
     rollouts: Path
-    """A collection from `vlafail collect`."""
+    """A collection from 'vlafail collect'."""
     ckpt: Path
     """The checkpoint that collected it."""
     detectors: str = "ace,stac,diff"

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
+from vlafail_rl.data.config import DemoConfig
 
 
 @dataclass
@@ -33,6 +33,8 @@ class Demos:
     """With rgb: side of the stored images (the 128x128 camera, area-downsampled; 0 keeps 128)."""
 
     def run(self) -> Path:
+        from vlafail_rl.data.demos import generate_demos
+
         cfg = DemoConfig(
             task=self.task,
             num=self.num,
@@ -48,6 +50,8 @@ class Demos:
 
 
 def main(cmd: Demos) -> None:
+    from vlafail_rl.data.demos import load_dataset
+
     path = cmd.run()
     _, doc = load_dataset(path)
     lengths = doc["demo_lengths"]

@@ -21,8 +21,6 @@ from pathlib import Path
 
 from vlafail_rl._io import atomic_write_text, check_output_file
 from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.detectors import fail_members, rank_fusion
-from vlafail_rl.metrics.summary import evaluate_detectors, format_table
 
 
 @dataclass
@@ -35,6 +33,9 @@ class Evaluate:
     """Optional path for the metrics as JSON."""
 
     def run(self) -> dict:
+        from vlafail_rl.detectors import fail_members, rank_fusion
+        from vlafail_rl.metrics.summary import evaluate_detectors
+
         if not self.scores.is_file():
             raise FileNotFoundError(f"no scores file at {self.scores}")
         try:
@@ -67,6 +68,8 @@ class Evaluate:
 
 
 def main(cmd: Evaluate) -> None:
+    from vlafail_rl.metrics.summary import format_table
+
     rows = cmd.run()
     print(format_table(rows))
     if cmd.output is not None:

@@ -16,7 +16,7 @@ import tyro
 from vlafail_rl import __version__
 from vlafail_rl.cli import collect, demos, evaluate, pipeline, suites, synthetic_demo, train
 from vlafail_rl.cli.common import setup_logging
-from vlafail_rl.pipeline import PipelineConfig
+from vlafail_rl.pipeline.config import PipelineConfig
 
 Command = (
     Annotated[
@@ -89,6 +89,11 @@ _RENAMED_FLAGS: dict[str, dict[str, str]] = {
     "collect": {"--ema": "--acc-ema"},
     "train": {"--ema": "--weight-ema"},
     "calibrate": {"--alpha": "--cp-alpha"},
+    "synthetic-demo": {
+        "--alpha": "--cp-alpha",
+        "--ema": "--acc-ema",
+        "--world.horizon": "--world.chunk-length",
+    },
 }
 _RENAMED_PREFIXES = {"pipeline": {"--arch.": "--train.arch."}}
 

@@ -14,15 +14,16 @@ from typing import Annotated
 import tyro
 
 from vlafail_rl.envs.registry import TASKS
-from vlafail_rl.pipeline import PRESETS, PipelineConfig, run_pipeline
+from vlafail_rl.pipeline.config import PRESET_DESCRIPTIONS, PRESETS, PipelineConfig
 
 PipelineCommand = Annotated[
-    tyro.extras.subcommand_type_from_defaults(PRESETS, prefix_names=False),
+    tyro.extras.subcommand_type_from_defaults(PRESETS, PRESET_DESCRIPTIONS, prefix_names=False),
     tyro.conf.subcommand("pipeline", description=__doc__.split("\n")[0].split(": ", 1)[1]),
 ]
 
 
 def main(cmd: PipelineConfig) -> None:
+    from vlafail_rl.pipeline.run import run_pipeline
     from vlafail_rl.report.tables import main_tables
 
     result = run_pipeline(cmd)

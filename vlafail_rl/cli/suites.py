@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from vlafail_rl.envs import SUITES, TASKS, get_task, list_suites
+from vlafail_rl.envs.registry import SUITES, TASKS, get_task, list_suites
 
 
 @dataclass

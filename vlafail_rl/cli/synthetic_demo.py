@@ -14,15 +14,12 @@ import logging
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-from tqdm.auto import tqdm
+from vlafail_rl.data.config import SyntheticConfig
 
-from vlafail_rl.calibration import calibrate
-from vlafail_rl.cli.common import json_dumps
-from vlafail_rl.data.synthetic import SyntheticConfig, SyntheticPolicyWorld, SyntheticRollouts
-from vlafail_rl.detectors import ACCConfig, ACCState, LLMDStatistics, acc_step, rank_fusion
-from vlafail_rl.metrics.summary import evaluate_detectors, format_table
+if TYPE_CHECKING:
+    from vlafail_rl.data.synthetic import SyntheticRollouts
 
 logger = logging.getLogger(__name__)
 
@@ -39,11 +36,11 @@ class SyntheticDemo:
     """Successful ID calibration episodes (never reused for testing)."""
     test_episodes: int = 300
     """Test episodes (failures at the config's failure rate)."""
-    alpha: float = 0.05
+    cp_alpha: float = 0.05
     """Conformal significance level."""
     v_min: float = 1e-3
-    """ACC velocity clamp."""
-    ema: float = 0.9
+    """ACC velocity floor."""
+    acc_ema: float = 0.9
     """ACC smoothing factor."""
     lam: float = 1e-6
     """LLMD covariance ridge."""
@@ -57,18 +54,28 @@ class SyntheticDemo:
                 f"{self.train_samples}, {self.calibration_episodes}, {self.test_episodes}"
             )
 
-    def _score(
-        self, stats: LLMDStatistics, roll: SyntheticRollouts
-    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        cfg = ACCConfig(executed=self.world.executed, v_min=self.v_min, alpha=self.ema)
+    def _score(self, stats: Any, roll: SyntheticRollouts) -> tuple[list[Any], list[Any]]:
+        import numpy as np
+
+        from vlafail_rl.detectors import ACCConfig, ACCState, acc_step
+
+        cfg = ACCConfig(executed=self.world.executed, v_min=self.v_min, alpha=self.acc_ema)
         llmd, acc = [], []
         for feats, chunks in zip(roll.features, roll.chunks, strict=True):
             llmd.append(stats.score(feats).numpy())  # one batched call over the episode
-            state = ACCState.zeros(1, self.world.horizon, 3)
+            state = ACCState.zeros(1, self.world.chunk_length, 3)
             acc.append(np.array([float(acc_step(state, c[None], cfg)[1]) for c in chunks]))
         return llmd, acc
 
     def run(self) -> dict:
+        from tqdm.auto import tqdm
+
+        from vlafail_rl._io import json_dumps
+        from vlafail_rl.calibration import calibrate
+        from vlafail_rl.data.synthetic import SyntheticPolicyWorld
+        from vlafail_rl.detectors import LLMDStatistics, rank_fusion
+        from vlafail_rl.metrics.summary import evaluate_detectors, format_table
+
         start = time.perf_counter()
         world = SyntheticPolicyWorld(self.world)
         batches = world.training_features(self.train_samples)
@@ -85,7 +92,7 @@ class SyntheticDemo:
             raise ValueError("the synthetic test set holds a single class; raise test_episodes")
         cal_llmd, cal_acc = self._score(stats, calib)
         test_llmd, test_acc = self._score(stats, test)
-        thresholds = calibrate({"llmd": cal_llmd, "acc": cal_acc}, alpha=self.alpha)
+        thresholds = calibrate({"llmd": cal_llmd, "acc": cal_acc}, alpha=self.cp_alpha)
         rows = evaluate_detectors(
             {"acc": test_acc, "llmd": test_llmd},
             test.failed,
@@ -115,7 +122,7 @@ def main(cmd: SyntheticDemo) -> None:
     print(
         f"Synthetic scored rollouts: {cmd.test_episodes} test episodes "
         f"({result['failure_rate']:.0%} failed: {result['failure_modes']}), "
-        f"{cmd.calibration_episodes} calibration episodes, alpha = {cmd.alpha}\n"
+        f"{cmd.calibration_episodes} calibration episodes, cp_alpha = {cmd.cp_alpha}\n"
     )
     print(result["table"])
     print(

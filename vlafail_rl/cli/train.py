@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlafail_rl.training import TrainConfig, fit_llmd_from_files, train
+from vlafail_rl.training.config import TrainConfig
 
 Train = TrainConfig
 
 
 def main_train(cmd: TrainConfig) -> None:
+    from vlafail_rl.training.trainer import train
+
     summary = train(cmd)
     print(
         f"{summary['task']} ({summary['obs_mode']} observations): {summary['train_steps']} "
@@ -39,6 +41,8 @@ class FitLLMD:
 
 
 def main_fit(cmd: FitLLMD) -> None:
+    from vlafail_rl.training.fit_llmd import fit_llmd_from_files
+
     path = fit_llmd_from_files(
         cmd.ckpt, cmd.data, cmd.out, cmd.lam, not cmd.global_stats, cmd.batch_size
     )

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-__all__ = ["BACKENDS", "OBS_MODES", "CollectConfig", "DemoConfig"]
+__all__ = ["BACKENDS", "OBS_MODES", "CollectConfig", "DemoConfig", "SyntheticConfig"]
 
 BACKENDS = ("process", "ray")
 RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
@@ -113,7 +113,7 @@ class CollectConfig:
     """ACC's smoothing factor (the EMA weight of the previous score; 0: raw scores)."""
     backend: Literal["process", "ray"] = "process"
     """Where the workers run: process (local subprocesses) or ray (Ray actors, local or a
-    cluster; needs `pip install -e '.[distributed]'`)."""
+    cluster; needs 'pip install -e '.[distributed]'')."""
     ray_address: str | None = None
     """With --backend ray: address of a running Ray cluster (e.g. 10.0.0.1:6379 or auto);
     None starts a local Ray instance with --workers CPUs."""
@@ -141,3 +141,29 @@ class CollectConfig:
             raise ValueError(
                 f"noise must be 'fixed' or 'parallel' (reproducible), got {self.noise!r}"
             )
+
+
+@dataclass(frozen=True)
+class SyntheticConfig:
+    """Sizes and difficulty of the synthetic rollout set."""
+
+    chunk_length: int = 16
+    """H, actions per chunk."""
+    executed: int = 8  # R
+    feature_dim: int = 32  # F
+    latent_dim: int = 6
+    steps: int = 40  # policy queries per episode
+    failure_rate: float = 0.4
+    shift_scale: float = 2.0  # how far failing latent states drift (in ID standard deviations)
+    jitter_scale: float = 0.03  # chunk disagreement of erratic failures (path units)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.executed < self.chunk_length:
+            raise ValueError(
+                f"need 1 <= executed < chunk_length, got {self.executed}, {self.chunk_length}"
+            )
+        if not 0.0 < self.failure_rate < 1.0:
+            raise ValueError(f"failure_rate must lie in (0, 1), got {self.failure_rate}")
+        if self.steps < 2:
+            raise ValueError(f"steps must be >= 2, got {self.steps}")

@@ -25,30 +25,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from vlafail_rl.data.config import SyntheticConfig
+
 __all__ = ["SyntheticConfig", "SyntheticPolicyWorld", "SyntheticRollouts"]
-
-
-@dataclass(frozen=True)
-class SyntheticConfig:
-    """Sizes and difficulty of the synthetic rollout set."""
-
-    horizon: int = 16  # H, actions per chunk
-    executed: int = 8  # R
-    feature_dim: int = 32  # F
-    latent_dim: int = 6
-    steps: int = 40  # policy queries per episode
-    failure_rate: float = 0.4
-    shift_scale: float = 2.0  # how far failing latent states drift (in ID standard deviations)
-    jitter_scale: float = 0.03  # chunk disagreement of erratic failures (path units)
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if not 1 <= self.executed < self.horizon:
-            raise ValueError(f"need 1 <= executed < horizon, got {self.executed}, {self.horizon}")
-        if not 0.0 < self.failure_rate < 1.0:
-            raise ValueError(f"failure_rate must lie in (0, 1), got {self.failure_rate}")
-        if self.steps < 2:
-            raise ValueError(f"steps must be >= 2, got {self.steps}")
 
 
 @dataclass
@@ -75,11 +54,11 @@ class SyntheticPolicyWorld:
         self.config = config
         rng = np.random.default_rng(config.seed)
         c = config
-        self._proj = rng.normal(size=(c.horizon, c.latent_dim, c.feature_dim)) / np.sqrt(
+        self._proj = rng.normal(size=(c.chunk_length, c.latent_dim, c.feature_dim)) / np.sqrt(
             c.latent_dim
         )
-        self._bias = rng.normal(size=(c.horizon, c.feature_dim)) * 0.3
-        self._mix = rng.normal(size=(c.horizon, c.feature_dim, c.feature_dim)) / np.sqrt(
+        self._bias = rng.normal(size=(c.chunk_length, c.feature_dim)) * 0.3
+        self._mix = rng.normal(size=(c.chunk_length, c.feature_dim, c.feature_dim)) / np.sqrt(
             c.feature_dim
         )
 
@@ -132,17 +111,17 @@ class SyntheticPolicyWorld:
                 )
             feats.append(torch.from_numpy(self._features(z, rng)).float())
             # A smooth reference path through 3-D space, sampled per executed action.
-            n_actions = c.steps * c.executed + c.horizon
+            n_actions = c.steps * c.executed + c.chunk_length
             tau = np.linspace(0.0, 1.0, n_actions)[:, None]
             freq = rng.uniform(1.0, 3.0, size=3)
             path = 0.2 * np.sin(2 * np.pi * freq * tau + rng.uniform(0, 6.3, size=3))
             ep_chunks = np.stack(
-                [path[k * c.executed : k * c.executed + c.horizon] for k in range(c.steps)]
+                [path[k * c.executed : k * c.executed + c.chunk_length] for k in range(c.steps)]
             )
             ep_chunks = ep_chunks + 2e-4 * rng.normal(size=ep_chunks.shape)
             if mode in ("erratic", "both"):
-                bend = np.cumsum(rng.normal(size=(c.steps, c.horizon, 3)), axis=1) / np.sqrt(
-                    c.horizon
+                bend = np.cumsum(rng.normal(size=(c.steps, c.chunk_length, 3)), axis=1) / np.sqrt(
+                    c.chunk_length
                 )
                 ep_chunks = ep_chunks + ramp[:, :, None] * c.jitter_scale * bend
             chunks.append(torch.from_numpy(ep_chunks).float())

@@ -8,27 +8,37 @@
 
 from __future__ import annotations
 
-from vlafail_rl.detectors.acc import ACCConfig, ACCState, acc_raw, acc_scores, acc_step
-from vlafail_rl.detectors.baselines import (
-    ace_cell_size,
-    ace_scores,
-    diff_scores,
-    mmd_rbf_median,
-    sample_diff_inputs,
-    stac_scores,
-)
-from vlafail_rl.detectors.fusion import empirical_rank, or_alarm, rank_fusion
-from vlafail_rl.detectors.llmd import LLMDAccumulator, LLMDStatistics
-from vlafail_rl.detectors.registry import (
-    Detector,
-    LiveContext,
-    detector_names,
-    detectors,
-    fail_members,
-    fail_scores,
-    get_detector,
-    register_detector,
-    unregister_detector,
+from vlafail_rl._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(
+    __name__,
+    {
+        "ACCConfig": "acc",
+        "ACCState": "acc",
+        "Detector": "registry",
+        "LLMDAccumulator": "llmd",
+        "LLMDStatistics": "llmd",
+        "LiveContext": "registry",
+        "acc_raw": "acc",
+        "acc_scores": "acc",
+        "acc_step": "acc",
+        "ace_cell_size": "baselines",
+        "ace_scores": "baselines",
+        "detector_names": "registry",
+        "detectors": "registry",
+        "diff_scores": "baselines",
+        "empirical_rank": "fusion",
+        "fail_members": "registry",
+        "fail_scores": "registry",
+        "get_detector": "registry",
+        "mmd_rbf_median": "baselines",
+        "or_alarm": "fusion",
+        "rank_fusion": "fusion",
+        "register_detector": "registry",
+        "sample_diff_inputs": "baselines",
+        "stac_scores": "baselines",
+        "unregister_detector": "registry",
+    },
 )
 
 __all__ = [

@@ -11,21 +11,28 @@ Importing this package registers nothing with gymnasium; building an env does.
 
 from __future__ import annotations
 
-from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
-from vlafail_rl.envs.maniskill import ManiSkillEnv, reset_with_fresh_contacts
-from vlafail_rl.envs.registry import (
-    SUITES,
-    TASKS,
-    SuiteSpec,
-    TaskSpec,
-    get_suite,
-    get_task,
-    list_suites,
-    register_suite,
-    register_task,
-    register_tasks,
-    unregister_suite,
-    unregister_task,
+from vlafail_rl._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(
+    __name__,
+    {
+        "ChunkConfig": "chunking",
+        "ManiSkillEnv": "maniskill",
+        "SUITES": "registry",
+        "SuiteSpec": "registry",
+        "TASKS": "registry",
+        "TaskSpec": "registry",
+        "chunk_to_ee_positions": "chunking",
+        "get_suite": "registry",
+        "get_task": "registry",
+        "list_suites": "registry",
+        "register_suite": "registry",
+        "register_task": "registry",
+        "register_tasks": "registry",
+        "reset_with_fresh_contacts": "maniskill",
+        "unregister_suite": "registry",
+        "unregister_task": "registry",
+    },
 )
 
 __all__ = [

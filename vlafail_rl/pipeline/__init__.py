@@ -8,8 +8,17 @@ replay baselines -> evaluate -> report, each stage cached under a run directory.
 
 from __future__ import annotations
 
-from vlafail_rl.pipeline.cache import StageCache
-from vlafail_rl.pipeline.config import PRESETS, PipelineConfig, preset
-from vlafail_rl.pipeline.run import run_pipeline
+from vlafail_rl._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(
+    __name__,
+    {
+        "PRESETS": "config",
+        "PipelineConfig": "config",
+        "StageCache": "cache",
+        "preset": "config",
+        "run_pipeline": "run",
+    },
+)
 
 __all__ = ["PRESETS", "PipelineConfig", "StageCache", "preset", "run_pipeline"]

@@ -41,7 +41,7 @@ def _positive(owner: str, **values: Any) -> None:
 
 @dataclass
 class DemoSettings:
-    """Motion-planned demonstrations (ignored with ``demo_root``)."""
+    """Motion-planned demonstrations (not used with demo_root)."""
 
     num: int = 150
     """Demonstrations per task."""
@@ -54,7 +54,7 @@ class DemoSettings:
 
 @dataclass
 class TrainSettings:
-    """Fine-tuning the flow policy (ignored with ``ckpt_root``)."""
+    """Fine-tuning the flow policy (not used with ckpt_root)."""
 
     steps: int = 3000
     batch_size: int = 128
@@ -179,7 +179,7 @@ class PipelineConfig:
     run_dir: Path = Path("runs/pipeline/default")
     """Where every stage writes its output (and its cache key)."""
     demo_root: Path | None = None
-    """Use the existing datasets <demo_root>/<task> (from `vlafail demos`) instead of generating."""
+    """Use the existing datasets <demo_root>/<task> (from 'vlafail demos') instead of generating."""
     ckpt_root: Path | None = None
     """Use the existing checkpoints <ckpt_root>/<task>/checkpoint instead of training."""
     seed: int = 0
@@ -231,7 +231,7 @@ class PipelineConfig:
 
 
 PRESET_DESCRIPTIONS = {
-    "quick": "what `make demo` runs: PickCube end to end in minutes on a 2-core machine",
+    "quick": "what 'make demo' runs: PickCube end to end in minutes on a 2-core machine",
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
     "full": "the six-task benchmark of docs/results.md (3 seeds)",

@@ -14,36 +14,42 @@
 
 from __future__ import annotations
 
-from vlafail_rl.policies.checkpoint import checkpoint_fingerprint, load_policy, save_policy
-from vlafail_rl.policies.flow import ChunkedFlowPolicy, FlowPolicyConfig, NoiseMode
-from vlafail_rl.policies.interface import (
-    ChunkedPolicy,
-    MissingCapabilityError,
-    has_capability,
-    load_chunked_policy,
-    noise_from_seed,
-    policy_batch,
-    register_policy_format,
-    require,
-    sample_chunks,
+from vlafail_rl._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(
+    __name__,
+    {
+        "ChunkedFlowPolicy": "flow",
+        "ChunkedPolicy": "interface",
+        "FeatureTap": "tap",
+        "FeatureTapError": "tap",
+        "FlowChunkedPolicy": "module",
+        "FlowPolicyActor": "module",
+        "FlowPolicyConfig": "flow",
+        "MLPFlowConfig": "mlp_flow",
+        "MLPFlowPolicy": "mlp_flow",
+        "MissingCapabilityError": "interface",
+        "NoiseMode": "flow",
+        "Normalizer": "normalizer",
+        "PolicyActor": "module",
+        "RangeNormalizer": "mlp_flow",
+        "as_chunked_policy": "module",
+        "checkpoint_fingerprint": "checkpoint",
+        "has_capability": "interface",
+        "load_chunked_policy": "interface",
+        "load_mlp_flow": "mlp_flow",
+        "load_policy": "checkpoint",
+        "noise_from_seed": "interface",
+        "policy_batch": "interface",
+        "register_policy_format": "interface",
+        "require": "interface",
+        "resize_pixels": "module",
+        "sample_chunks": "interface",
+        "save_mlp_flow": "mlp_flow",
+        "save_policy": "checkpoint",
+        "train_mlp_flow": "mlp_flow",
+    },
 )
-from vlafail_rl.policies.mlp_flow import (
-    MLPFlowConfig,
-    MLPFlowPolicy,
-    RangeNormalizer,
-    load_mlp_flow,
-    save_mlp_flow,
-    train_mlp_flow,
-)
-from vlafail_rl.policies.module import (
-    FlowChunkedPolicy,
-    FlowPolicyActor,
-    PolicyActor,
-    as_chunked_policy,
-    resize_pixels,
-)
-from vlafail_rl.policies.normalizer import Normalizer
-from vlafail_rl.policies.tap import FeatureTap, FeatureTapError
 
 __all__ = [
     "ChunkedFlowPolicy",

@@ -2,10 +2,21 @@
 
 from __future__ import annotations
 
-from vlafail_rl.training.data import ChunkWindows
-from vlafail_rl.training.evaluate import SuccessRate, evaluate_success
-from vlafail_rl.training.fit_llmd import fit_llmd, fit_llmd_from_files
-from vlafail_rl.training.trainer import PolicyArch, TrainConfig, train
+from vlafail_rl._lazy import lazy_exports
+
+__getattr__, __dir__ = lazy_exports(
+    __name__,
+    {
+        "ChunkWindows": "data",
+        "PolicyArch": "trainer",
+        "SuccessRate": "evaluate",
+        "TrainConfig": "trainer",
+        "evaluate_success": "evaluate",
+        "fit_llmd": "fit_llmd",
+        "fit_llmd_from_files": "fit_llmd",
+        "train": "trainer",
+    },
+)
 
 __all__ = [
     "ChunkWindows",

@@ -13,11 +13,8 @@ __all__ = ["PolicyArch", "TrainConfig"]
 
 @dataclass
 class PolicyArch:
-    """Architecture of a policy trained from scratch (ignored with ``init_from``).
-
-    The fields are :class:`~vlafail_rl.policies.FlowPolicyConfig`'s, less the sizes the data
-    fixes (``obs_dim``, ``action_dim``); they are repeated here so the CLI can show them.
-    """
+    """Architecture of a policy trained from scratch (a checkpoint fine-tuned from keeps its
+    own). The data fixes the observation and action sizes."""
 
     chunk_length: int = 16
     """H, actions per chunk."""
@@ -42,7 +39,7 @@ class TrainConfig:
     task: str = "PickCube"
     """Task the demos are of (also used for evaluation rollouts)."""
     data: Path = Path("data/demos/PickCube")
-    """Demo dataset directory (from `vlafail demos`)."""
+    """Demo dataset directory (from 'vlafail demos')."""
     out: Path = Path("runs/train/PickCube")
     """Run directory: checkpoints, logs."""
     init_from: Path | None = None
