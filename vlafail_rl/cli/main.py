@@ -152,7 +152,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = list(sys.argv[1:] if argv is None else argv)
     debug = "--debug" in args or os.environ.get("VLAFAIL_DEBUG", "") not in ("", "0")
-    args = [a for a in args if a != "--debug"]
+    quiet = "--quiet" in args or "-q" in args
+    bars = "--progress" in args
+    args = [a for a in args if a not in ("--debug", "--quiet", "-q", "--progress")]
     try:
         args = _import_plugins(args)
     except ImportError as err:
@@ -168,16 +170,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             args=args,
             prog="vlafail",
             description=f"vlafail-rl {__version__}: runtime failure detection (LLMD, ACC, FAIL) "
-            "for chunked flow-matching robot policies. Add --debug to any command for "
-            "tracebacks, --plugin MODULE to import your own tasks, suites, detectors or "
-            "policy formats first, --version for the version.",
+            "for chunked flow-matching robot policies. Options of every command: --quiet "
+            "(warnings and errors only, no progress), --progress (progress bars even when "
+            "output is not a terminal; by default a terminal gets bars and a file gets log "
+            "lines), --debug (debug logs and tracebacks), --plugin MODULE (import your own "
+            "tasks, suites, detectors or policy formats first); --version prints the version.",
         )
     except ValueError as err:  # a dataclass __post_init__ refusing an argument's value
         if debug:
             raise
         print(f"vlafail: error: {err}", file=sys.stderr)
         return 2
-    setup_logging(verbose=debug)
+    from vlafail_rl._progress import set_progress_mode
+
+    setup_logging(verbose=debug, quiet=quiet)
+    set_progress_mode("off" if quiet else "bar" if bars else "auto")
     try:
         _RUNNERS[type(cmd)](cmd)
     except _USER_ERRORS as err:

@@ -68,9 +68,8 @@ class SyntheticDemo:
         return llmd, acc
 
     def run(self) -> dict:
-        from tqdm.auto import tqdm
-
         from vlafail_rl._io import json_dumps
+        from vlafail_rl._progress import progress as progress_bar
         from vlafail_rl.calibration import calibrate
         from vlafail_rl.data.synthetic import SyntheticPolicyWorld
         from vlafail_rl.detectors import LLMDStatistics, rank_fusion
@@ -81,7 +80,7 @@ class SyntheticDemo:
         batches = world.training_features(self.train_samples)
         n_batches = -(-self.train_samples // 256)
         stats = LLMDStatistics.fit(
-            tqdm(batches, total=n_batches, desc="fit LLMD", unit="batch", leave=False),
+            progress_bar(batches, total=n_batches, desc="fit LLMD", unit="batch", leave=False),
             lam=self.lam,
             noise_seed=self.world.seed,
             checkpoint_fingerprint="synthetic",

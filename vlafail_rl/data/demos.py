@@ -42,8 +42,8 @@ from typing import Any
 import torch
 from safetensors.torch import load_file, save_file
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs.registry import TaskSpec, get_suite, get_task, register_tasks
 from vlafail_rl.policies.module import resize_pixels
 
@@ -337,12 +337,12 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
     max_seeds = cfg.max_seeds or 20 * cfg.num
     seeds = (s for s in range(cfg.start_seed, cfg.start_seed + max_seeds) if s not in ok | failed)
     have = len([s for s in ok if s >= cfg.start_seed])
-    bar = tqdm(
+    bar = progress_bar(
         total=cfg.num,
         initial=min(have, cfg.num),
         desc=f"demos {spec.name}",
         unit="demo",
-        disable=not progress,
+        enabled=progress,
     )
 
     n_failed = len(failed)

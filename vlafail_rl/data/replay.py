@@ -22,9 +22,9 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from vlafail_rl._io import OutputLock, atomic_write
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.rollouts import Episode, load_rollouts
 from vlafail_rl.detectors import ace_cell_size
 from vlafail_rl.policies import (
@@ -171,7 +171,7 @@ def score_rollouts(
             ace_alpha,
         )
     with OutputLock(rollouts, "vlafail score"):
-        for e in tqdm(episodes, desc="replay baselines", unit="ep", disable=not progress):
+        for e in progress_bar(episodes, desc="replay baselines", unit="ep", enabled=progress):
             scores = replay_scores(policy, e, detectors, samples, cell, seed + e.index)
             tensors = {**e.steps, **scores}
             meta = {**e.meta, "baseline_samples": str(samples)}

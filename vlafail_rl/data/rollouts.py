@@ -29,9 +29,9 @@ import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
-from tqdm.auto import tqdm
 
 from vlafail_rl._io import OutputLock, atomic_write, check_output_dir
+from vlafail_rl._progress import progress as progress_bar
 
 __all__ = [
     "BACKENDS",
@@ -376,11 +376,11 @@ def _collect(
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **quiet,
         )
-    bar = tqdm(
+    bar = progress_bar(
         total=len(todo),
         desc=f"collect {store_meta['task']}/{cfg.suite}",
         unit="ep",
-        disable=not progress,
+        enabled=progress,
     )
     try:
         for batch in collector:

@@ -18,9 +18,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 from vlafail_rl._io import read_json
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.pipeline.cache import StageCache, file_digest
 from vlafail_rl.pipeline.config import PipelineConfig
 
@@ -333,7 +333,7 @@ def _scores_stage(
         meta: list[dict[str, Any]] = []
         r = policy.executed
         live = detector_names("live")
-        for k, (split, e) in enumerate(tqdm(splits, desc=f"scores seed {seed}", unit="ep")):
+        for k, (split, e) in enumerate(progress_bar(splits, desc=f"scores seed {seed}", unit="ep")):
             batch = episode_batch(policy, e)
             # the live detectors' stored scores (LLMD under seed k's a0* is replayed)
             s = {d: e.steps[d].reshape(-1) for d in live if d in e.steps}

@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tqdm.auto import tqdm
 
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
 from vlafail_rl.policies.flow import ChunkedFlowPolicy, NoiseMode
 from vlafail_rl.policies.module import FlowPolicyActor
@@ -63,8 +63,8 @@ def evaluate_success(
     successes = 0
     policy.eval()
     try:
-        for _ in tqdm(
-            range(episodes), desc=f"eval {task}/{suite}", disable=not progress, leave=False
+        for _ in progress_bar(
+            range(episodes), desc=f"eval {task}/{suite}", enabled=progress, leave=False
         ):
             td = env.reset()
             for _ in range(queries):

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from tqdm.auto import tqdm
 
 from vlafail_rl._io import check_output_file
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.detectors import LLMDStatistics
 from vlafail_rl.policies import (
@@ -34,7 +34,9 @@ def _feature_batches(
     progress: bool,
 ) -> Iterator[torch.Tensor]:
     n = next(iter(inputs.values())).shape[0]
-    for start in tqdm(range(0, n, batch_size), desc="fit LLMD", unit="batch", disable=not progress):
+    for start in progress_bar(
+        range(0, n, batch_size), desc="fit LLMD", unit="batch", enabled=progress
+    ):
         stop = min(start + batch_size, n)
         batch = TensorDict({k: v[start:stop] for k, v in inputs.items()}, batch_size=[stop - start])
         with torch.no_grad():

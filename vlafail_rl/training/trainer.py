@@ -24,9 +24,9 @@ from dataclasses import asdict
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
 from vlafail_rl._io import OutputLock, atomic_write_text
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.policies import (
     ChunkedFlowPolicy,
@@ -179,7 +179,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
     loggers = _make_loggers(cfg)
     start = time.perf_counter()
     history: list[dict[str, float]] = []
-    bar = tqdm(range(cfg.steps), desc=f"train {cfg.task}", unit="step", disable=not progress)
+    bar = progress_bar(range(cfg.steps), desc=f"train {cfg.task}", unit="step", enabled=progress)
     running = None
     for step in bar:
         for group in opt.param_groups:
