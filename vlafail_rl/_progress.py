@@ -7,8 +7,8 @@ process-wide mode (:func:`set_progress_mode`, set by the CLI's ``--progress`` / 
 - ``"bar"``: always a bar; ``"log"``: always log lines; ``"off"``: nothing.
 
 Log lines (``INFO``, logger ``vlafail_rl.progress``) report every 10% of the work (at most
-one line per 5 s) or every 30 s, and once at the end, so a log file or a W&B ``output.log`` reads line by line, without the
-carriage-return records a bar writes.
+one line per 5 s) or every 30 s, and once at the end, so a log file or a W&B ``output.log``
+reads line by line, without the carriage-return records a bar writes.
 """
 
 from __future__ import annotations

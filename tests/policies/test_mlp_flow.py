@@ -29,7 +29,8 @@ from vlafail_rl.policies import (
     save_mlp_flow,
     train_mlp_flow,
 )
-from vlafail_rl.policies.interface import check_policy, registered_policy_formats
+from vlafail_rl.policies.formats import registered_policy_formats
+from vlafail_rl.policies.interface import check_policy
 from vlafail_rl.policies.mlp_flow import MLP_FLOW_FORMAT, mlp_flow_fingerprint
 from vlafail_rl.training import fit_llmd
 

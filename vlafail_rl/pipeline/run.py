@@ -17,8 +17,7 @@ import logging
 from pathlib import Path
 from typing import Any
 
-from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, read_json
-from vlafail_rl.cli.common import json_dumps
+from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, json_dumps, read_json
 from vlafail_rl.pipeline.cache import StageCache, stage_hook, stage_result
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages import run_task

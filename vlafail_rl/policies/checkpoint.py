@@ -107,12 +107,3 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolic
     meta = dict(doc.get("meta") or {})
     meta["fingerprint"] = checkpoint_fingerprint(path)
     return policy.to(device).eval(), meta
-
-
-def load_flow_policy(path: str | Path, device: str = "cpu") -> tuple[Any, dict[str, Any]]:
-    """The loader of this format for :func:`vlafail_rl.policies.load_chunked_policy`: the
-    checkpoint as a :class:`~vlafail_rl.policies.interface.ChunkedPolicy`."""
-    from vlafail_rl.policies.module import FlowChunkedPolicy
-
-    policy, meta = load_policy(path, device)
-    return FlowChunkedPolicy(policy), meta

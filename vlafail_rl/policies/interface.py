@@ -25,15 +25,13 @@ Optional capabilities, used when present:
   chunks at flow times ``t [B, n]`` and noises ``[B, n, H, D_noise]`` (the Diff baseline;
   a policy without it cannot be scored by Diff, see :func:`require`).
 
-:func:`load_chunked_policy` loads any checkpoint whose ``config.json`` names a registered
-format (:func:`register_policy_format`); see ``docs/policies.md`` for wrapping your own
-policy, including LeRobot and openpi ones.
+:func:`vlafail_rl.policies.formats.load_chunked_policy` loads any checkpoint whose
+``config.json`` names a registered format (``register_policy_format``); see
+``docs/policies.md`` for wrapping your own policy, including LeRobot and openpi ones.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import torch
@@ -43,12 +41,9 @@ __all__ = [
     "ChunkedPolicy",
     "MissingCapabilityError",
     "has_capability",
-    "load_chunked_policy",
     "noise_from_seed",
     "policy_batch",
     "predict_with_features",
-    "register_policy_format",
-    "registered_policy_formats",
     "require",
     "sample_chunks",
 ]
@@ -218,58 +213,3 @@ def sample_chunks(
     noise = torch.randn(b * n, *policy.noise_shape, generator=generator)
     chunks = policy.predict_action_chunk(rep, noise)
     return chunks.reshape(b, n, *chunks.shape[1:])
-
-
-# ------------------------------------------------------------------ checkpoint formats
-PolicyLoader = Callable[[Path, str], tuple[ChunkedPolicy, dict[str, Any]]]
-_FORMATS: dict[str, PolicyLoader] = {}
-
-
-def register_policy_format(name: str, loader: PolicyLoader) -> None:
-    """Registers a checkpoint format: ``loader(path, device)`` -> ``(policy, meta)``.
-
-    ``name`` is the ``"format"`` entry of the checkpoint's ``config.json``; ``meta`` must hold
-    ``"fingerprint"``, a digest of everything that determines the policy's outputs (weights,
-    normalisation, config), which LLMD statistics and thresholds are bound to.
-    """
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a policy format needs a non-empty name, got {name!r}")
-    _FORMATS[name] = loader
-
-
-def registered_policy_formats() -> list[str]:
-    """The checkpoint formats :func:`load_chunked_policy` reads."""
-    _register_builtin()
-    return sorted(_FORMATS)
-
-
-def _register_builtin() -> None:
-    from vlafail_rl.policies.checkpoint import CHECKPOINT_FORMAT, load_flow_policy
-
-    _FORMATS.setdefault(CHECKPOINT_FORMAT, load_flow_policy)
-    import vlafail_rl.policies.mlp_flow  # noqa: F401  (registers "vlafail-mlp-flow" on import)
-
-
-def load_chunked_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedPolicy, dict]:
-    """Loads a checkpoint of any registered format as a :class:`ChunkedPolicy`.
-
-    Raises:
-        FileNotFoundError: without ``config.json``.
-        ValueError: naming the file, for an unknown format or an invalid checkpoint.
-    """
-    from vlafail_rl._io import read_json
-
-    _register_builtin()
-    path = Path(path)
-    doc = read_json(path / "config.json", "policy checkpoint config")
-    fmt = doc.get("format")
-    if fmt not in _FORMATS:
-        raise ValueError(
-            f"{path / 'config.json'} has checkpoint format {fmt!r}; registered formats: "
-            f"{', '.join(sorted(_FORMATS))} (register yours with register_policy_format)"
-        )
-    policy, meta = _FORMATS[fmt](path, device)
-    check_policy(policy)
-    if not meta.get("fingerprint"):
-        raise ValueError(f"the loader of format {fmt!r} returned no fingerprint for {path}")
-    return policy, meta

@@ -57,7 +57,6 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from vlafail_rl._io import OutputLock, atomic_write, atomic_write_text, check_output_dir, read_json
-from vlafail_rl.policies.interface import register_policy_format
 from vlafail_rl.policies.tap import FeatureTap
 
 __all__ = [
@@ -565,9 +564,6 @@ def load_mlp_flow(path: str | Path, device: str = "cpu") -> tuple[MLPFlowPolicy,
     meta = dict(doc.get("meta") or {})
     meta["fingerprint"] = mlp_flow_fingerprint(path)
     return MLPFlowPolicy(config, norm, module).to(device).eval(), meta
-
-
-register_policy_format(MLP_FLOW_FORMAT, load_mlp_flow)
 
 
 # --------------------------------------------------------------------------- training
