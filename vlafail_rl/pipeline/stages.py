@@ -71,12 +71,14 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
 def _train_stage(
     cfg: PipelineConfig, task: str, demos: dict[str, Any], cache: StageCache
 ) -> dict[str, Any]:
-    from vlafail_rl.policies import checkpoint_fingerprint
+    from vlafail_rl.policies import load_chunked_policy
     from vlafail_rl.training import TrainConfig, train
 
     if cfg.ckpt_root is not None:
         ckpt = Path(cfg.ckpt_root) / task / "checkpoint"
-        inputs = {"external": str(ckpt), "fingerprint": checkpoint_fingerprint(ckpt)}
+        # any registered checkpoint format: its own loader says what identifies it
+        _, meta = load_chunked_policy(ckpt)
+        inputs = {"external": str(ckpt), "fingerprint": meta["fingerprint"]}
         summary_path = ckpt.parent / "summary.json"
         summary = read_json(summary_path, "training summary") if summary_path.is_file() else {}
         # the checkpoint where it is now (its fingerprint is in the key), absolute
