@@ -138,12 +138,23 @@ def _stages(cfg: PipelineConfig) -> tuple[list[dict[str, Any]], dict[str, Any], 
         from vlafail_rl.report.build import build_report
 
         extra = [s for s in [_overhead_section(overhead)] if s is not None]
-        paths = build_report(d, runs, cfg.to_dict(), cfg.figures, extra)
+        paths = build_report(d, runs, _report_config(cfg.to_dict()), cfg.figures, extra)
         return {k: str(v) for k, v in paths.items()}
 
     report = cache.run("report", inputs, make)
     events += cache.events
     return runs, report, events
+
+
+def _report_config(config: dict[str, Any]) -> dict[str, Any]:
+    """The run's config with the conformal level as ``alpha``, where the report reads it.
+
+    The config nests it (``calibration.cp_alpha``); run folders written before the nesting
+    hold ``alpha`` itself; 0.05 when neither is there.
+    """
+    calibration = config.get("calibration")
+    nested = calibration.get("cp_alpha") if isinstance(calibration, dict) else None
+    return {**config, "alpha": nested if nested is not None else config.get("alpha", 0.05)}
 
 
 def load_task_results(run_dir: Path, task: str) -> dict[str, Any] | None:
@@ -223,7 +234,8 @@ def _report_from_cache(
     from vlafail_rl.report.build import build_report
 
     config_path = run_dir / "config.json"
-    config = read_json(config_path, "run config") if config_path.is_file() else {"alpha": 0.05}
+    config = read_json(config_path, "run config") if config_path.is_file() else {}
+    config = _report_config(config)
     runs, missing = [], []
     for task in tasks:
         r = load_task_results(run_dir, task)
