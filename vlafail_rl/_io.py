@@ -33,6 +33,7 @@ __all__ = [
     "check_output_dir",
     "check_output_file",
     "json_dumps",
+    "load_tensors",
     "read_json",
     "temp_path",
 ]
@@ -101,6 +102,31 @@ def read_json(path: str | Path, what: str = "JSON file") -> dict[str, Any]:
     if not isinstance(doc, dict):
         raise ValueError(f"{what} {path} must hold a JSON object, got {type(doc).__name__}")
     return doc
+
+
+def load_tensors(path: str | Path, what: str = "safetensors file") -> dict[str, Any]:
+    """The tensors of a safetensors file, read as untrusted input (no code runs).
+
+    Raises:
+        FileNotFoundError: if the file is missing.
+        ValueError: naming the file, if it is corrupt or truncated, or a floating tensor
+            holds NaN or inf.
+    """
+    import torch
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no {what} at {path}")
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError) as err:
+        raise ValueError(f"{what} {path} is corrupt or truncated: {err}") from None
+    for key, t in tensors.items():
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            raise ValueError(f"{what} {path}: tensor {key!r} holds NaN or inf")
+    return tensors
 
 
 def _strict(value: Any) -> Any:

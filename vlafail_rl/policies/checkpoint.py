@@ -15,11 +15,15 @@ import json
 from pathlib import Path
 from typing import Any
 
-import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from vlafail_rl._io import atomic_write, atomic_write_text, check_output_dir, read_json
+from vlafail_rl._io import (
+    atomic_write,
+    atomic_write_text,
+    check_output_dir,
+    load_tensors,
+    read_json,
+)
 from vlafail_rl.policies.flow import ChunkedFlowPolicy, FlowPolicyConfig
 from vlafail_rl.policies.normalizer import Normalizer
 
@@ -62,19 +66,6 @@ def save_policy(
     return checkpoint_fingerprint(path)
 
 
-def _load_tensors(path: Path, what: str) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise FileNotFoundError(f"no {what} at {path}")
-    try:
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{what} {path} is corrupt or truncated: {err}") from None
-    for key, t in tensors.items():
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{what} {path}: tensor {key!r} holds NaN or inf")
-    return tensors
-
-
 def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolicy, dict[str, Any]]:
     """Loads a checkpoint (no code executed); returns the policy (eval mode) and its metadata.
 
@@ -97,11 +88,11 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolic
     except (TypeError, ValueError) as err:
         raise ValueError(f"{cfg_path} has an invalid policy config: {err}") from None
     norm_path = path / "normalizer.safetensors"
-    norm = Normalizer.from_tensors(_load_tensors(norm_path, "policy normaliser"), norm_path)
+    norm = Normalizer.from_tensors(load_tensors(norm_path, "policy normaliser"), norm_path)
     policy = ChunkedFlowPolicy(config, norm)
     weights_path = path / "model.safetensors"
     try:
-        policy.load_state_dict(_load_tensors(weights_path, "policy weights"))
+        policy.load_state_dict(load_tensors(weights_path, "policy weights"))
     except RuntimeError as err:
         raise ValueError(f"{weights_path}: weights do not match {cfg_path}: {err}") from None
     meta = dict(doc.get("meta") or {})

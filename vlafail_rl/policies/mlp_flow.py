@@ -51,12 +51,18 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from tensordict import TensorDictBase
 from torch import nn
 
-from vlafail_rl._io import OutputLock, atomic_write, atomic_write_text, check_output_dir, read_json
+from vlafail_rl._io import (
+    OutputLock,
+    atomic_write,
+    atomic_write_text,
+    check_output_dir,
+    load_tensors,
+    read_json,
+)
 from vlafail_rl.policies.tap import FeatureTap
 
 __all__ = [
@@ -202,11 +208,11 @@ class RangeNormalizer:
         low, high = self.action_low.to(action), self.action_high.to(action)
         return (action + 1) / 2 * (high - low) + low
 
-    def to_tensors(self) -> dict[str, torch.Tensor]:
+    def toload_tensors(self) -> dict[str, torch.Tensor]:
         return {k: getattr(self, k).detach().cpu().contiguous() for k in _STAT_KEYS}
 
     @classmethod
-    def from_tensors(cls, tensors: dict[str, torch.Tensor], source: object) -> RangeNormalizer:
+    def fromload_tensors(cls, tensors: dict[str, torch.Tensor], source: object) -> RangeNormalizer:
         """From the tensors of a statistics file; errors name ``source``."""
         missing = [k for k in _STAT_KEYS if k not in tensors]
         if missing:
@@ -502,7 +508,7 @@ def save_mlp_flow(
     path = check_output_dir(path, "checkpoint folder")
     state = {k: v.detach().cpu().contiguous() for k, v in policy.module.state_dict().items()}
     atomic_write(path / _WEIGHTS, lambda tmp: save_file(state, str(tmp)))
-    stats = policy.normalizer.to_tensors()
+    stats = policy.normalizer.toload_tensors()
     atomic_write(path / _STATS, lambda tmp: save_file(stats, str(tmp)))
     doc = {
         "format": MLP_FLOW_FORMAT,
@@ -512,19 +518,6 @@ def save_mlp_flow(
     }
     atomic_write_text(path / _CONFIG, json.dumps(doc, indent=2) + "\n")
     return mlp_flow_fingerprint(path)
-
-
-def _tensors(path: Path, what: str) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise FileNotFoundError(f"no {what} at {path}")
-    try:
-        tensors = load_file(str(path))
-    except (SafetensorError, OSError) as err:
-        raise ValueError(f"{what} {path} is corrupt or truncated: {err}") from None
-    for key, t in tensors.items():
-        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
-            raise ValueError(f"{what} {path}: tensor {key!r} holds NaN or inf")
-    return tensors
 
 
 def load_mlp_flow(path: str | Path, device: str = "cpu") -> tuple[MLPFlowPolicy, dict[str, Any]]:
@@ -549,16 +542,16 @@ def load_mlp_flow(path: str | Path, device: str = "cpu") -> tuple[MLPFlowPolicy,
     except (TypeError, ValueError) as err:
         raise ValueError(f"{cfg_path} has an invalid policy config: {err}") from None
     stats_path = path / _STATS
-    norm = RangeNormalizer.from_tensors(
-        _tensors(stats_path, "normalisation statistics"), stats_path
+    norm = RangeNormalizer.fromload_tensors(
+        load_tensors(stats_path, "normalisation statistics"), stats_path
     )
     for side, dim in (("obs", config.obs_dim), ("action", config.action_dim)):
-        if norm.to_tensors()[f"{side}_low"].shape != (dim,):
+        if norm.toload_tensors()[f"{side}_low"].shape != (dim,):
             raise ValueError(f"{stats_path}: {side} statistics do not have {dim} dimensions")
     module = MLPFlowNet(config)
     weights_path = path / _WEIGHTS
     try:
-        module.load_state_dict(_tensors(weights_path, "policy weights"))
+        module.load_state_dict(load_tensors(weights_path, "policy weights"))
     except RuntimeError as err:
         raise ValueError(f"{weights_path}: weights do not match {cfg_path}: {err}") from None
     meta = dict(doc.get("meta") or {})
