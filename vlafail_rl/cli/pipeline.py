@@ -66,3 +66,5 @@ def main_report(cmd: Report) -> None:
     if result["missing"]:
         print(f"Not finished (left out): {', '.join(result['missing'])}")
     print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")
+    if result.get("wandb_sync"):
+        print(f"W&B (offline): {result['wandb_sync']}")
