@@ -82,9 +82,9 @@ logger = logging.getLogger(__name__)
 MLP_FLOW_FORMAT = "vlafail-mlp-flow"
 """The ``"format"`` entry of this policy's ``config.json``."""
 
-# The file names are those of the built-in format on purpose: with ``--ckpt-root`` the
-# pipeline keys its train stage on vlafail_rl.policies.checkpoint_fingerprint, which reads
-# exactly these three files (vlafail_rl/pipeline/stages.py, _train_stage).
+# The same file names as the built-in format (common ones: LeRobot's weights are also
+# model.safetensors); nothing depends on it, the format is told apart by config.json's
+# "format" and identified by mlp_flow_fingerprint.
 _CONFIG = "config.json"
 _WEIGHTS = "model.safetensors"
 _STATS = "normalizer.safetensors"
