@@ -144,6 +144,11 @@ def _llmd_stage(
             policy, meta = load_chunked_policy(trained["checkpoint"])
             data, _ = load_dataset(demos["path"])
             obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
+            if offset and policy.noise_seed is None:
+                raise ValueError(
+                    f"seeds={cfg.seeds} repeats LLMD under other prior-noise seeds, which needs "
+                    "the policy's noise_seed (an int); this policy has none: use --seeds 1"
+                )
             seed = None if policy.noise_seed is None else policy.noise_seed + offset
             stats = fit_llmd(
                 policy,

@@ -9,7 +9,8 @@ import torch
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
 from vlafail_rl.policies.flow import ChunkedFlowPolicy, NoiseMode
-from vlafail_rl.policies.module import FlowPolicyActor
+from vlafail_rl.policies.interface import ChunkedPolicy
+from vlafail_rl.policies.module import FlowPolicyActor, as_chunked_policy
 
 __all__ = ["SuccessRate", "evaluate_success"]
 
@@ -27,7 +28,7 @@ class SuccessRate:
 
 
 def evaluate_success(
-    policy: ChunkedFlowPolicy,
+    policy: ChunkedFlowPolicy | ChunkedPolicy,
     task: str,
     suite: str = "id",
     episodes: int = 50,
@@ -44,9 +45,10 @@ def evaluate_success(
     evaluated in ``ManiSkillEnv(obs_mode="rgb")``, whose camera images the actor resizes to
     the policy's ``image_size``; ``render_backend`` defaults to ``"cpu"`` there (SAPIEN's
     renderer on any Vulkan device, lavapipe included) and to ``"none"`` for state policies.
+    Any :class:`~vlafail_rl.policies.ChunkedPolicy` works (an image policy reads ``pixels``).
     """
-    c = policy.config
-    obs_mode = "rgb" if c.image_size else "state"
+    c = as_chunked_policy(policy)
+    obs_mode = "rgb" if "pixels" in c.in_keys else "state"
     if render_backend is None:
         render_backend = "cpu" if obs_mode == "rgb" else "none"
     env = ManiSkillEnv(
@@ -58,10 +60,11 @@ def evaluate_success(
         obs_mode=obs_mode,
         render_backend=render_backend,
     )
-    actor = FlowPolicyActor(policy, noise=noise, features=False)
+    actor = FlowPolicyActor(c, noise=noise, features=False)
     queries = env.episode_length // c.executed
     successes = 0
-    policy.eval()
+    if hasattr(policy, "eval"):
+        policy.eval()
     try:
         for _ in progress_bar(
             range(episodes), desc=f"eval {task}/{suite}", enabled=progress, leave=False
