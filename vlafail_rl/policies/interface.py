@@ -175,7 +175,10 @@ def policy_batch(policy: ChunkedPolicy, source: TensorDictBase) -> TensorDict:
     for key in policy.in_keys:
         value = source.get(key, None)
         if value is None:
-            raise KeyError(f"the policy reads {list(policy.in_keys)} but the input has no {key!r}")
+            hint = " (an image policy: use an env with obs_mode='rgb')" if key == "pixels" else ""
+            raise KeyError(
+                f"the policy reads {list(policy.in_keys)} but the input has no {key!r}{hint}"
+            )
         out[key] = value.reshape(n, *value.shape[len(lead) :])
     return TensorDict(out, batch_size=[n])
 
