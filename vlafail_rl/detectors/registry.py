@@ -7,7 +7,7 @@ live one, its TorchRL transform) plus one :func:`register_detector` call::
 
     register_detector(Detector(
         name="jerk", title="Jerk", kind="live", live_key="jerk_score",
-        make_live=lambda ctx: JerkScore(executed=ctx.executed),
+        make_live=make_jerk_score,  # def make_jerk_score(ctx): return JerkScore(ctx.executed)
     ))
 
 Kinds:
@@ -18,7 +18,9 @@ Kinds:
   (:func:`vlafail_rl.data.replay.replay_scores`); ``replay(ctx)`` returns ``[T]`` scores.
 - ``"fused"``: FAIL, the OR (online) / rank fusion (offline) of the ``fail_member`` detectors.
 
-This module is pure Python: factories import what they need when called.
+This module is pure Python: factories import what they need when called. Collection ships
+the live entries to its worker processes, so with ``workers > 1`` a live detector's
+``make_live`` must be picklable (a module-level function, not a lambda).
 """
 
 from __future__ import annotations
