@@ -132,6 +132,8 @@ _META = {
 
 
 def _fake_calibration(monkeypatch, successes: int, failures: int) -> list:
+    """Stand-in calibration episodes (random scores, the metadata thresholds are bound to):
+    the thresholds stage is tested here, not collection, which runs for real elsewhere."""
     rng = np.random.default_rng(2)
     eps = [
         SimpleNamespace(
