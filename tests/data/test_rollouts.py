@@ -51,11 +51,10 @@ def test_same_episodes_whatever_the_worker_count(ckpt, tmp_path):
     collect_rollouts(one, progress=False)
     collect_rollouts(two, progress=False)
     a, b = load_rollouts(tmp_path / "one"), load_rollouts(tmp_path / "two")
-    for x, y in zip(a, b[:2], strict=True):
-        assert x.seed == y.seed
-        torch.testing.assert_close(
-            x.steps["observation"][0], y.steps["observation"][0], rtol=0, atol=0
-        )
+    for x, y in zip(a, b, strict=True):  # every stored tensor, bit for bit
+        assert x.seed == y.seed and x.steps.keys() == y.steps.keys()
+        for key in x.steps:
+            assert torch.equal(x.steps[key], y.steps[key]), (x.index, key)
 
 
 def test_killed_collection_resumes_without_loss_or_duplicates(ckpt, tmp_path):
