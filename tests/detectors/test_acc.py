@@ -174,3 +174,33 @@ def test_step_rejects_shape_mismatch():
     state = ACCState.zeros(2, 4, 3)
     with pytest.raises(ValueError, match=r"\(2, 5, 3\).*\(2, 4, 3\)"):
         acc_step(state, torch.randn(2, 5, 3), ACCConfig(executed=2))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_debiased_start_is_the_weighted_mean_of_the_raw_scores(seed):
+    """start="debiased": s^k / (1 - alpha^k), i.e. sum_j (1-alpha) alpha^(k-j) raw^j over
+    j = 1..k divided by the weights' sum; batch and incremental forms agree."""
+    rng = np.random.default_rng(100 + seed)
+    h, r, t_len = 8, 4, int(rng.integers(2, 9))
+    chunks = rng.normal(size=(t_len, h, 3))
+    alpha = float(rng.choice([0.5, 0.9]))
+    raw = brute_force_acc(chunks, r, h - r, 1e-3, 0.0, True)  # alpha 0: the raw scores
+    want = [0.0]
+    for k in range(1, t_len):
+        w = [(1 - alpha) * alpha ** (k - j) for j in range(1, k + 1)]
+        want.append(sum(wj * raw[j] for wj, j in zip(w, range(1, k + 1), strict=True)) / sum(w))
+    got = acc_scores(torch.from_numpy(chunks), r, alpha=alpha, start="debiased")
+    np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-15)
+    zero = acc_scores(torch.from_numpy(chunks), r, alpha=alpha)  # the default stays as written
+    np.testing.assert_allclose(zero.numpy(), brute_force_acc(chunks, r, h - r, 1e-3, alpha, True))
+    cfg = ACCConfig(executed=r, alpha=alpha, start="debiased")
+    state = ACCState.zeros(1, h, 3, dtype=torch.float64)
+    step = [float(acc_step(state, torch.from_numpy(c)[None], cfg)[1]) for c in chunks]
+    np.testing.assert_allclose(step, want, rtol=1e-12, atol=1e-15)
+    state.reset_()
+    assert float(acc_step(state, torch.from_numpy(chunks[0])[None], cfg)[1]) == 0.0
+
+
+def test_unknown_ema_start_names_the_valid_ones():
+    with pytest.raises(ValueError, match=r"start must be one of \('zero', 'debiased'\), got 'one'"):
+        acc_scores(torch.zeros(2, 8, 3), 4, start="one")

@@ -183,3 +183,14 @@ def test_llmd_features_spec_takes_h_from_the_chunk_when_the_statistics_lack_it()
     with pytest.raises(ValueError, match="cannot tell the number of feature tokens"):
         _ = plain.full_action_spec
     plain.close()
+
+
+def test_acc_transform_with_the_debiased_start_equals_the_offline_scores():
+    env = TransformedEnv(MAKE(seed=4, episode_length=48), ACCScore(executed=8, start="debiased"))
+    td = env.rollout(6)  # random chunks, one episode of 6 queries
+    env.close()
+    offline = acc_scores(td["next", "chunk_ee_pos"].double(), executed=8, start="debiased")
+    torch.testing.assert_close(
+        td["next", "acc_score"].squeeze(-1), offline.float(), rtol=1e-4, atol=1e-6
+    )
+    assert float(td["next", "acc_score"][0]) == 0.0

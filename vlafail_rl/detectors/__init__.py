@@ -16,6 +16,7 @@ __getattr__, __dir__ = lazy_exports(
         "ACCConfig": "acc",
         "ACCState": "acc",
         "Detector": "registry",
+        "EMA_STARTS": "acc",
         "LLMDAccumulator": "llmd",
         "LLMDStatistics": "llmd",
         "LiveContext": "registry",
@@ -42,6 +43,7 @@ __getattr__, __dir__ = lazy_exports(
 )
 
 __all__ = [
+    "EMA_STARTS",
     "ACCConfig",
     "ACCState",
     "Detector",

@@ -8,7 +8,11 @@ step. With 1-based ``i``:
   ``velocity_norm=False``, the ablation);
 - ``raw^k = (1/D)(1/O) sum_d (1/v^k_d) sum_{i=1..O} |a^{k-1}_{R+i,d} - a^k_{i,d}|``,
   ``raw^0 = 0``;
-- ``s^0 = 0``, ``s^k = alpha s^{k-1} + (1 - alpha) raw^k`` (``alpha = 0.9``).
+- ``s^0 = 0``, ``s^k = alpha s^{k-1} + (1 - alpha) raw^k`` (``alpha = 0.9``): the paper's
+  equation as written (``start="zero"``, the default). Started at 0, the average reaches only
+  ``1 - alpha^k`` of its level after ``k`` queries (72% after 12 queries at 0.9);
+  ``start="debiased"`` reports ``s^k / (1 - alpha^k)`` instead (``k >= 1``; 0 at ``k = 0``),
+  the weighted mean of ``raw^1 .. raw^k``.
 
 Two forms compute the same numbers: :func:`acc_scores` over whole episodes (batched over any
 leading dimensions), and :class:`ACCState` with :func:`acc_step`, one policy query at a time
@@ -24,7 +28,9 @@ import torch
 
 from vlafail_rl._validation import check_float_tensor
 
-__all__ = ["ACCConfig", "ACCState", "acc_raw", "acc_scores", "acc_step"]
+__all__ = ["EMA_STARTS", "ACCConfig", "ACCState", "acc_raw", "acc_scores", "acc_step"]
+
+EMA_STARTS = ("zero", "debiased")
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,8 @@ class ACCConfig:
         v_min: the velocity clamp (> 0 when ``velocity_norm``); 1e-3 by default.
         alpha: EMA smoothing in ``[0, 1)``; 0 gives the raw scores.
         velocity_norm: divide by the clamped per-dimension range (the paper's ACC).
+        start: ``"zero"`` (the EMA starts at 0, as the paper's equation) or ``"debiased"``
+            (divided by ``1 - alpha^k``).
     """
 
     executed: int
@@ -44,6 +52,7 @@ class ACCConfig:
     v_min: float = 1e-3
     alpha: float = 0.9
     velocity_norm: bool = True
+    start: str = "zero"
 
     def __post_init__(self) -> None:
         if isinstance(self.executed, bool) or not isinstance(self.executed, int):
@@ -56,6 +65,8 @@ class ACCConfig:
             raise ValueError(f"alpha must lie in [0, 1), got {self.alpha!r}")
         if self.velocity_norm and not self.v_min > 0.0:
             raise ValueError(f"v_min must be > 0 with velocity normalisation, got {self.v_min!r}")
+        if self.start not in EMA_STARTS:
+            raise ValueError(f"start must be one of {EMA_STARTS}, got {self.start!r}")
 
     def resolve_overlap(self, horizon: int) -> int:
         """O for chunks of length ``horizon`` (H), after checking ``R < H`` and ``O <= H - R``."""
@@ -101,6 +112,7 @@ def acc_scores(
     v_min: float = 1e-3,
     alpha: float = 0.9,
     velocity_norm: bool = True,
+    start: str = "zero",
 ) -> torch.Tensor:
     """Smoothed ACC scores of consecutive chunks of an episode.
 
@@ -112,6 +124,8 @@ def acc_scores(
         v_min: the velocity clamp.
         alpha: EMA smoothing; 0 returns the raw scores.
         velocity_norm: divide by the clamped per-dimension range of each chunk's overlap.
+        start: ``"zero"`` (``s^0 = 0``, the default) or ``"debiased"`` (``s^k / (1 -
+            alpha^k)``).
 
     Returns:
         ``[..., T]`` scores, in the dtype of ``chunks``.
@@ -126,7 +140,7 @@ def acc_scores(
         >>> acc_scores(chunks, executed=2).tolist()
         [0.0, 0.0, 0.0, 0.0]
     """
-    cfg = ACCConfig(executed, overlap, v_min, alpha, velocity_norm)
+    cfg = ACCConfig(executed, overlap, v_min, alpha, velocity_norm, start)
     raw = acc_raw(chunks, cfg)
     if cfg.alpha == 0.0:
         return raw
@@ -135,6 +149,9 @@ def acc_scores(
     for k in range(raw.shape[-1]):
         prev = cfg.alpha * prev + (1.0 - cfg.alpha) * raw[..., k]
         out[..., k] = prev
+    if cfg.start == "debiased" and out.shape[-1] > 1:
+        k = torch.arange(1, out.shape[-1], dtype=out.dtype, device=out.device)
+        out[..., 1:] = out[..., 1:] / (1.0 - cfg.alpha**k)
     return out
 
 
@@ -149,11 +166,17 @@ class ACCState:
         prev_chunk: ``[B, H, D]`` last chunk seen by each env.
         smoothed: ``[B]`` current EMA score.
         has_prev: ``[B]`` whether each env has a previous chunk since its last reset.
+        steps: ``[B]`` queries since the last reset (for the debiased start).
     """
 
     prev_chunk: torch.Tensor
     smoothed: torch.Tensor
     has_prev: torch.Tensor
+    steps: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        if self.steps is None:
+            self.steps = torch.zeros_like(self.smoothed)
 
     @classmethod
     def zeros(
@@ -175,6 +198,7 @@ class ACCState:
         if mask is None:
             self.smoothed.zero_()
             self.has_prev.fill_(False)
+            self.steps.zero_()
             return
         mask = mask.reshape(-1).to(self.has_prev.device)
         if mask.shape != self.has_prev.shape:
@@ -184,6 +208,7 @@ class ACCState:
             )
         self.smoothed.masked_fill_(mask, 0.0)
         self.has_prev.masked_fill_(mask, False)
+        self.steps.masked_fill_(mask, 0.0)
 
 
 def acc_step(
@@ -220,4 +245,11 @@ def acc_step(
     state.smoothed.mul_(config.alpha).add_(raw, alpha=1.0 - config.alpha)
     state.prev_chunk.copy_(chunk)
     state.has_prev.fill_(True)
-    return raw, state.smoothed.clone()
+    if config.start == "debiased" and config.alpha > 0.0:
+        # query k of the episode (0-based) is debiased by 1 - alpha^k; k = 0 scores 0 anyway
+        bias = 1.0 - torch.pow(torch.full_like(state.steps, config.alpha), state.steps)
+        out = torch.where(state.steps > 0, state.smoothed / bias.clamp_min(1e-12), state.smoothed)
+    else:
+        out = state.smoothed.clone()
+    state.steps.add_(1.0)
+    return raw, out

@@ -149,7 +149,9 @@ class ACCScore(Transform):
 
     Args:
         executed: R, actions executed per query.
-        overlap, v_min, alpha, velocity_norm: as :func:`vlafail_rl.detectors.acc_scores`.
+        overlap, v_min, alpha, velocity_norm, start: as
+            :func:`vlafail_rl.detectors.acc_scores` (``start="debiased"`` divides the EMA by
+            ``1 - alpha^k``; the default ``"zero"`` is the paper's equation).
         positions_key: the chunk's predicted absolute end-effector positions ``[*, H, 3]``.
         raw_key, score_key: output keys (``[*, 1]`` float; 0 at reset).
 
@@ -169,9 +171,10 @@ class ACCScore(Transform):
         positions_key: str = "chunk_ee_pos",
         raw_key: str = "acc_raw",
         score_key: str = "acc_score",
+        start: str = "zero",
     ) -> None:
         super().__init__(in_keys=[positions_key], out_keys=[raw_key, score_key])
-        self.config = ACCConfig(executed, overlap, v_min, alpha, velocity_norm)
+        self.config = ACCConfig(executed, overlap, v_min, alpha, velocity_norm, start)
         self.positions_key = positions_key
         self.raw_key = raw_key
         self.score_key = score_key
