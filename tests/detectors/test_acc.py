@@ -204,3 +204,51 @@ def test_debiased_start_is_the_weighted_mean_of_the_raw_scores(seed):
 def test_unknown_ema_start_names_the_valid_ones():
     with pytest.raises(ValueError, match=r"start must be one of \('zero', 'debiased'\), got 'one'"):
         acc_scores(torch.zeros(2, 8, 3), 4, start="one")
+
+
+def _brute_vmin(demos, h, r, quantile, motion):
+    """The rule of docs/method.md, window by window in plain Python."""
+    o = h - r
+    spans = []
+    for path in demos:
+        for start in range(0, len(path) - o + 1, r):
+            window = path[start : start + o]
+            span = [max(p[d] for p in window) - min(p[d] for p in window) for d in range(3)]
+            if max(span) > motion:
+                spans += span
+    return float(np.quantile(spans, quantile))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_vmin_rule_from_demos_matches_its_definition(seed):
+    from vlafail_rl.detectors import vmin_from_demos
+
+    rng = np.random.default_rng(seed)
+    demos = []
+    for _ in range(4):
+        steps = int(rng.integers(20, 60))
+        moving = np.cumsum(rng.normal(scale=0.01, size=(steps, 3)), axis=0)
+        held = np.repeat(moving[-1:], int(rng.integers(0, 30)), axis=0)  # still at the end
+        demos.append(np.concatenate([moving, held]))
+    q = float(rng.choice([0.1, 0.5, 0.9]))
+    want = _brute_vmin(demos, 16, 8, q, 5e-3)
+    got = vmin_from_demos([torch.from_numpy(d) for d in demos], 16, 8, quantile=q)
+    assert got == pytest.approx(want, rel=1e-9)
+    # padded [N, T, 3] with lengths gives the same as the unpadded demos
+    t_max = max(len(d) for d in demos) + 5
+    padded = torch.zeros(len(demos), t_max, 3, dtype=torch.float64)
+    for i, d in enumerate(demos):
+        padded[i, : len(d)] = torch.from_numpy(d)
+        padded[i, len(d) :] = torch.from_numpy(d[-1])
+    lengths = [len(d) for d in demos]
+    assert vmin_from_demos(padded, 16, 8, lengths=lengths, quantile=q) == pytest.approx(want)
+
+
+def test_vmin_rule_without_motion_says_so():
+    from vlafail_rl.detectors import vmin_from_demos
+
+    still = [torch.zeros(50, 3), torch.full((30, 3), 0.2)]
+    with pytest.raises(ValueError, match="found no motion in the demonstrations"):
+        vmin_from_demos(still, 16, 8)
+    with pytest.raises(ValueError, match="quantile must lie in"):
+        vmin_from_demos(still, 16, 8, quantile=2.0)

@@ -39,6 +39,7 @@ __getattr__, __dir__ = lazy_exports(
         "sample_diff_inputs": "baselines",
         "stac_scores": "baselines",
         "unregister_detector": "registry",
+        "vmin_from_demos": "acc",
     },
 )
 
@@ -69,4 +70,5 @@ __all__ = [
     "sample_diff_inputs",
     "stac_scores",
     "unregister_detector",
+    "vmin_from_demos",
 ]

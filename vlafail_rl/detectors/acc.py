@@ -28,7 +28,15 @@ import torch
 
 from vlafail_rl._validation import check_float_tensor
 
-__all__ = ["EMA_STARTS", "ACCConfig", "ACCState", "acc_raw", "acc_scores", "acc_step"]
+__all__ = [
+    "EMA_STARTS",
+    "ACCConfig",
+    "ACCState",
+    "acc_raw",
+    "acc_scores",
+    "acc_step",
+    "vmin_from_demos",
+]
 
 EMA_STARTS = ("zero", "debiased")
 
@@ -253,3 +261,67 @@ def acc_step(
         out = state.smoothed.clone()
     state.steps.add_(1.0)
     return raw, out
+
+
+def vmin_from_demos(
+    positions: list[torch.Tensor] | torch.Tensor,
+    chunk_length: int,
+    executed: int,
+    lengths: list[int] | torch.Tensor | None = None,
+    quantile: float = 0.5,
+    motion: float = 5e-3,
+) -> float:
+    """ACC's ``v_min`` from the demonstrations alone: the typical per-dimension motion over an
+    overlap window while the robot moves.
+
+    The rule (``docs/method.md``): cut each demonstration's end-effector path ``p_0 ..
+    p_{L-1}`` into the windows a receding-horizon execution compares, ``O = H - R``
+    consecutive positions starting every ``R`` steps (``p_{jR} .. p_{jR+O-1}``); keep the
+    windows in which the robot moves (some dimension spans more than ``motion`` metres); return
+    the ``quantile`` of the per-dimension spans ``max - min`` of the kept windows. Nothing
+    but demonstrations enters, so test rollouts cannot move it.
+
+    Args:
+        positions: per demo ``[L, 3]`` end-effector positions, or ``[N, T, 3]``.
+        chunk_length: H; executed: R (``1 <= R < H``).
+        lengths: per demo, the steps before padding (default: all of them).
+        quantile: which quantile of the spans (0.5: the median).
+        motion: metres a window must span in some dimension to count as moving.
+
+    Raises:
+        ValueError: on bad arguments, or when no window of any demonstration moves.
+
+    Example:
+        >>> path = torch.zeros(40, 3, dtype=torch.float64)
+        >>> path[:, 0] = torch.arange(40, dtype=torch.float64) * 0.01  # 1 cm a step along x
+        >>> vmin_from_demos([path], chunk_length=16, executed=8, quantile=1.0)  # 7 steps x 1 cm
+        0.07
+    """
+    if not 1 <= executed < chunk_length:
+        raise ValueError(f"need 1 <= executed < chunk_length, got R={executed}, H={chunk_length}")
+    if not 0.0 <= quantile <= 1.0:
+        raise ValueError(f"quantile must lie in [0, 1], got {quantile!r}")
+    if not motion > 0:
+        raise ValueError(f"motion must be a positive number of metres, got {motion!r}")
+    demos = list(positions.unbind(0)) if isinstance(positions, torch.Tensor) else list(positions)
+    if lengths is not None:
+        demos = [d[: int(n)] for d, n in zip(demos, lengths, strict=True)]
+    overlap = chunk_length - executed
+    spans = []
+    for d in demos:
+        d = torch.as_tensor(d, dtype=torch.float64)
+        if d.ndim != 2:
+            raise ValueError(f"each demo's positions must be [L, D], got {tuple(d.shape)}")
+        if d.shape[0] < overlap:
+            continue
+        windows = d.unfold(0, overlap, executed)  # [W, D, O]
+        span = windows.amax(-1) - windows.amin(-1)  # [W, D]
+        spans.append(span[span.amax(-1) > motion])
+    moving = torch.cat(spans) if spans else torch.empty(0, 3, dtype=torch.float64)
+    if moving.numel() == 0:
+        raise ValueError(
+            f"found no motion in the demonstrations: no overlap window of {overlap} steps spans "
+            f"more than motion={motion} m in any dimension; check the positions (metres) or "
+            "lower motion"
+        )
+    return round(float(torch.quantile(moving.flatten(), quantile)), 12)
