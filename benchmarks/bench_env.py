@@ -6,6 +6,8 @@
 2. Worker speed-up on this 2-core machine: ParallelEnv with 2 worker processes against one
    env, and TorchRL's MultiSyncCollector with 2 workers against a single-process Collector,
    all collecting chunked steps with random chunks.
+3. Reset cost: a ManiSkillEnv reset (which repeats the seeded reset after one physics step,
+   so that contacts are the new episode's) against a plain ManiSkill reset of the same env.
 
 Run: ``make bench`` or ``.venv/bin/python -m benchmarks.bench_env``.
 """
@@ -105,8 +107,32 @@ def collector_rate(workers: int) -> float:
     return rate
 
 
+def reset_times(resets: int = 100) -> tuple[float, float]:
+    """Seconds per reset: plain ``env.reset(seed)`` and ``reset_with_fresh_contacts``."""
+    from benchmarks._timing import interleaved
+    from vlafail_rl.envs import reset_with_fresh_contacts
+
+    env = ManiSkillEnv(TASK, seed=0)
+    raw = env._env  # the ManiSkill env the wrapper holds
+    seeds = range(resets)
+    best = interleaved(
+        {
+            "plain": lambda: [raw.reset(seed=s) for s in seeds],
+            "fresh contacts": lambda: [reset_with_fresh_contacts(raw, seed=s) for s in seeds],
+        },
+        rounds=3,
+    )
+    env.close()
+    return best["plain"] / resets, best["fresh contacts"] / resets
+
+
 def main() -> None:
     torch.set_num_threads(1)
+    plain, fresh = reset_times()
+    print(
+        f"env: reset {plain * 1e3:.1f} ms plain, {fresh * 1e3:.1f} ms with fresh contacts "
+        f"({fresh / plain:.2f}x)"
+    )
     rates = {"raw": [], "wrapper": [], "wrapper_chunked": []}
     for _ in range(3):  # interleaved repeats; best of each
         rates["raw"].append(raw_rate())

@@ -255,17 +255,6 @@ def test_trajectory_after_a_grasp_equals_the_fresh_envs_bit_for_bit(fresh_grasp,
     assert_same_tensordict(again, traj)
 
 
-def test_reset_contact_refresh_costs_little(env_after_a_grasp):
-    """The repeated reset keeps a reset's cost in milliseconds (about 2x: two resets)."""
-    import time
-
-    env = env_after_a_grasp
-    start = time.perf_counter()
-    for k in range(10):
-        env.reset_with_seed(100 + k)
-    assert (time.perf_counter() - start) / 10 < 0.5
-
-
 @pytest.mark.gpu
 def test_gpu_partial_reset_does_not_step_the_other_envs():
     """The CPU contact refresh (a physics step) is not applied to GPU-batched envs, where it

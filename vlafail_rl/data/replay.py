@@ -36,10 +36,7 @@ from vlafail_rl.policies import (
     sample_chunks,
 )
 
-__all__ = ["BASELINES", "ReplayContext", "episode_batch", "replay_scores", "score_rollouts"]
-
-BASELINES = ("ace", "stac", "diff")
-"""The paper's baselines (the built-in replay detectors)."""
+__all__ = ["ReplayContext", "episode_batch", "replay_scores", "score_rollouts"]
 
 
 def episode_batch(policy: ChunkedPolicy, episode: Episode) -> TensorDict:
