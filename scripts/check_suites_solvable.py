@@ -1,7 +1,9 @@
 """Motion-planner success on every task x physical suite: evidence that OOD setups stay solvable.
 
 Sensing/actuation suites (obs-noise, action-noise, latency) perturb only what the policy sees
-and commands, not the task, so they are not planned here.
+and commands, not the task, so they are not planned here; nor are the image-only families
+(visual, camera, background: ``IMAGE_ONLY_FAMILIES``), which change no physics and which the
+planner, blind to images, solves exactly as ``id``.
 
 Usage: ``.venv/bin/python scripts/check_suites_solvable.py --seeds 5`` (prints a Markdown table).
 """

@@ -9,7 +9,7 @@ from vlafail_rl.envs.registry import SUITES, TASKS, get_task, list_suites
 
 @dataclass
 class Suites:
-    """List the tasks (horizon, control mode) and their in- and out-of-distribution suites."""
+    """List the tasks (horizon, control mode) and their ID and OOD suites, image-only ones too."""
 
     task: str | None = None
     """Only this task."""
@@ -19,9 +19,9 @@ class Suites:
         lines = []
         for spec in tasks:
             lines.append(f"{spec.name} ({spec.episode_length}-step episodes, {spec.control_mode})")
-            for name in list_suites(spec.name):
+            for name in list_suites(spec.name, obs_mode="rgb"):
                 s = SUITES[name]
-                lines.append(f"  {name:<13} {s.family:<10} {s.description}")
+                lines.append(f"  {name:<13} {s.family:<11} {s.description}")
         return "\n".join(lines)
 
 

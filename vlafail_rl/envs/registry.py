@@ -1,7 +1,7 @@
 """Tasks and their in-distribution (ID) and out-of-distribution (OOD) suites, by name.
 
 A *task* is one of the six tabletop tasks; a *suite* is a named, seeded, deterministic
-setting of it: ``id`` (the training distribution) or an OOD perturbation from one of four
+setting of it: ``id`` (the training distribution) or an OOD perturbation from one of its
 families. Physical perturbations (layout, object, scene) are task options of
 :mod:`vlafail_rl.envs.tasks`; actuation and sensing perturbations are applied by
 :class:`~vlafail_rl.envs.ManiSkillEnv` around the simulator with their own seeded generator.
@@ -19,9 +19,14 @@ families. Physical perturbations (layout, object, scene) are task options of
 | ``latency`` | actuation/sensing | actions applied 2 control steps late |
 | ``recolor`` | visual | manipulated objects painted blue-green (``obs_mode="rgb"`` only) |
 | ``dim`` | visual | scene lighting at 35% (``obs_mode="rgb"`` only) |
+| ``camera-shift`` | camera | task camera moved by (0, 4, 3) cm (``obs_mode="rgb"`` only) |
+| ``camera-orbit`` | camera | task camera orbited 20 deg yaw, 10 deg up (``obs_mode="rgb"`` only) |
+| ``table-color`` | background | table painted slate blue, untextured (``obs_mode="rgb"`` only) |
 
-Visual suites change nothing a state observation contains, so they are offered only to
-image-observation envs (``list_suites(task, obs_mode="rgb")``).
+The visual, camera and background families (:data:`IMAGE_ONLY_FAMILIES`) change nothing a
+state observation contains, nor the physics, so their suites are offered only to
+image-observation envs (``list_suites(task, obs_mode="rgb")``). A moved camera is one pose for
+every parallel env of a batch.
 
 Both tables are open: :func:`register_task` adds any registered ManiSkill3 task (e.g. your
 own ``@register_env`` class) and :func:`register_suite` any OOD setting (task keyword
@@ -37,6 +42,7 @@ from types import MappingProxyType
 from typing import Any
 
 __all__ = [
+    "IMAGE_ONLY_FAMILIES",
     "SUITES",
     "TASKS",
     "SuiteSpec",
@@ -83,6 +89,10 @@ class TaskSpec:
         return self.episode_length
 
 
+IMAGE_ONLY_FAMILIES: frozenset[str] = frozenset({"visual", "camera", "background"})
+"""Suite families only images see (no change to physics or state): need ``obs_mode="rgb"``."""
+
+
 @dataclass(frozen=True)
 class SuiteSpec:
     """One named ID or OOD setting; ``task_kwargs`` go to the task class."""
@@ -102,6 +112,15 @@ class SuiteSpec:
     @property
     def is_id(self) -> bool:
         return self.family == "id"
+
+    @property
+    def image_only(self) -> bool:
+        """Whether only image observations see it (its family is in IMAGE_ONLY_FAMILIES)."""
+        return self.family in IMAGE_ONLY_FAMILIES
+
+    def offered_to(self, obs_mode: str) -> bool:
+        """Whether envs with ``obs_mode`` observations may run it (image-only need "rgb")."""
+        return not self.image_only or obs_mode == "rgb"
 
     def applies_to(self, task: TaskSpec) -> bool:
         if self.tasks is not None and task.name not in self.tasks:
@@ -192,6 +211,24 @@ _SUITES: dict[str, SuiteSpec] = dict(
                 "scene lighting at 35% (images only)",
                 task_kwargs={"light_scale": 0.35},
             ),
+            _suite(
+                "camera-shift",
+                "camera",
+                "task camera moved 4 cm sideways and 3 cm up (images only)",
+                task_kwargs={"camera_shift": (0.0, 0.04, 0.03)},
+            ),
+            _suite(
+                "camera-orbit",
+                "camera",
+                "task camera orbited 20 deg yaw, 10 deg up (images only)",
+                task_kwargs={"camera_orbit_deg": (20.0, 10.0)},
+            ),
+            _suite(
+                "table-color",
+                "background",
+                "table painted slate blue, untextured (images only)",
+                task_kwargs={"table_color": (0.2, 0.25, 0.4, 1.0)},
+            ),
         )
     }
 )
@@ -278,8 +315,8 @@ def register_suite(
     Args:
         name: the suite's name (``--suite name``).
         family: its failure family (``"layout"``, ``"object"``, ``"scene"``,
-            ``"actuation"``, ``"visual"`` or your own; ``"visual"`` suites are offered to
-            image observations only).
+            ``"actuation"``, ``"visual"``, ``"camera"``, ``"background"`` or your own; those
+            in :data:`IMAGE_ONLY_FAMILIES` are offered to image observations only).
         description: one line for ``vlafail suites`` and the report.
         task_kwargs: keyword arguments of the task class (e.g. ``{"mass_scale": 2.0}``).
         sim_config: ManiSkill ``sim_config`` overrides for ``gym.make``.
@@ -353,28 +390,42 @@ def list_suites(task: str | TaskSpec, obs_mode: str = "state") -> list[str]:
     """Names of the suites available for ``task`` with ``obs_mode`` observations (``id`` first)."""
     spec = get_task(task)
     return [
-        s
-        for s, suite in SUITES.items()
-        if suite.applies_to(spec) and (suite.family != "visual" or obs_mode == "rgb")
+        s for s, suite in SUITES.items() if suite.applies_to(spec) and suite.offered_to(obs_mode)
     ]
+
+
+def _image_only_message(suite: SuiteSpec, obs_mode: str) -> str:
+    return (
+        f"suite {suite.name!r} changes only what cameras see: {suite.family} suites need "
+        f"obs_mode='rgb', not {obs_mode!r}"
+    )
 
 
 def get_suite(task: str | TaskSpec, suite: str | SuiteSpec, obs_mode: str = "state") -> SuiteSpec:
     """The suite called ``suite`` of ``task`` (a :class:`SuiteSpec` is checked and returned).
 
     Raises:
-        ValueError: naming the valid suites of that task (visual suites need ``obs_mode="rgb"``).
+        ValueError: naming the valid suites of that task (the suites of the image-only
+            families, :data:`IMAGE_ONLY_FAMILIES`, need ``obs_mode="rgb"``).
     """
     if isinstance(suite, SuiteSpec):
-        if suite.family == "visual" and obs_mode != "rgb":
-            raise ValueError(f"suite {suite.name!r} is visual: it needs obs_mode='rgb'")
+        if not suite.offered_to(obs_mode):
+            raise ValueError(_image_only_message(suite, obs_mode))
         return suite
     valid = list_suites(task, obs_mode)
     if suite not in valid:
-        hint = " (visual suites need obs_mode='rgb')" if suite in SUITES else ""
-        raise ValueError(
-            f"unknown suite {suite!r} for task {task!r}{hint}; valid suites: {', '.join(valid)}"
-        )
+        known = SUITES.get(suite)
+        if (
+            known is not None
+            and not known.offered_to(obs_mode)
+            and known.applies_to(get_task(task))
+        ):
+            raise ValueError(
+                f"{_image_only_message(known, obs_mode)}; valid suites: {', '.join(valid)}"
+            )
+        what = "unknown suite" if known is None else "suite"
+        verb = "for" if known is None else "does not apply to"
+        raise ValueError(f"{what} {suite!r} {verb} task {task!r}; valid suites: {', '.join(valid)}")
     return SUITES[suite]
 
 

@@ -14,35 +14,107 @@ construction *is* the in-distribution task, bit for bit):
 - **scene**: ``num_distractors`` small free cubes placed around the manipulated object at
   every reset (they are physical, and absent from state observations);
 - **visual** (seen only by image observations): ``object_color`` (RGBA of the manipulated
-  objects) and ``light_scale`` (scene lighting intensity).
+  objects) and ``light_scale`` (scene lighting intensity);
+- **camera** (images only): ``camera_orbit_deg`` (yaw, pitch) orbits the task camera
+  (``base_camera``) about its look-at point and ``camera_shift`` (dx, dy, dz) then translates
+  it; both rewrite the task's default camera pose deterministically (see
+  :func:`moved_camera_pose`). ManiSkill builds one camera pose for all parallel envs, so every
+  env of a batch sees the same moved camera; a per-env pose would need the camera mounted on
+  a kinematic actor moved in ``_initialize_episode``, which is not built;
+- **background** (images only): ``table_color`` and ``floor_color``, RGBA painted over the
+  textured render materials of the table (legs included) and of the floor.
+
+None of the visual, camera or background options touches physics or the state observation.
 
 Randomisation only touches the envs being reset (``env_idx``) and draws from ManiSkill's
 seeded torch RNG, so a seeded reset is deterministic. The mixin wraps the task's
 ``_load_scene`` and ``_initialize_episode``; a task supplies small hooks:
 :meth:`_ood_primary` (the actor whose spawn defines the layout), :meth:`_ood_movers` (every
 actor moved with it), :meth:`_ood_bodies` (actors whose mass, friction and colour change),
-optionally :meth:`_ood_before_load` and :meth:`_ood_anchor_xy`, plus the class attribute
-``ood_spawn`` (centre and half extents of the training spawn rectangle).
+optionally :meth:`_ood_before_load`, :meth:`_ood_anchor_xy` and :meth:`_ood_background`, plus the
+class attributes ``ood_spawn`` (centre and half extents of the training spawn rectangle) and
+``ood_camera`` (the uid of the camera the camera options move).
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Sequence
 from typing import Any, ClassVar
 
 import numpy as np
 import sapien
 import torch
+from mani_skill.sensors.camera import parse_camera_configs
 from mani_skill.utils.building import actors
 from mani_skill.utils.structs.pose import Pose
 
-__all__ = ["OODMixin"]
+__all__ = ["OODMixin", "moved_camera_pose"]
 
 DISTRACTOR_HALF_SIZE = 0.015
 DISTRACTOR_COLORS = ([0.1, 0.3, 0.9, 1.0], [0.9, 0.8, 0.1, 1.0], [0.6, 0.2, 0.7, 1.0])
+MIN_PIVOT_DISTANCE = 0.05  # metres in front of the camera, for cameras aimed away from the origin
+
+
+def _rotation(axis: np.ndarray, angle: float) -> sapien.Pose:
+    """The rotation by ``angle`` (radians) about the unit ``axis`` through the origin."""
+    return sapien.Pose(q=[np.cos(angle / 2), *(np.sin(angle / 2) * axis)])
+
+
+def moved_camera_pose(
+    pose: sapien.Pose | Pose,
+    shift: Sequence[float] = (0.0, 0.0, 0.0),
+    orbit_deg: Sequence[float] = (0.0, 0.0),
+) -> sapien.Pose:
+    """A camera pose orbited about its look-at point, then translated.
+
+    The look-at point (the pivot) is the point of the camera's optical axis (its local +x, as
+    in SAPIEN) nearest the world origin, the centre of the tabletop that the tasks aim their
+    cameras at; it lies at least ``MIN_PIVOT_DISTANCE`` in front of the camera. The orbit is
+    a rigid rotation about that pivot: first ``pitch`` about the camera's horizontal left
+    axis (positive raises the camera and makes it look down more steeply), then ``yaw`` about
+    the world's vertical axis (positive turns it counter-clockwise seen from above). The pivot
+    stays on the optical axis and a camera without roll keeps none. ``shift`` then moves the
+    camera by ``(dx, dy, dz)`` metres in the world frame, its orientation unchanged.
+
+    Args:
+        pose: the camera's world pose (a batched ManiSkill pose must hold one pose).
+        shift: translation ``(dx, dy, dz)`` in metres, world frame.
+        orbit_deg: ``(yaw, pitch)`` in degrees.
+
+    Returns:
+        The moved pose (the input is not changed).
+    """
+    if isinstance(pose, Pose):
+        pose = pose.sp
+    matrix = pose.to_transformation_matrix()
+    eye, forward, left = matrix[:3, 3], matrix[:3, 0], matrix[:3, 1]
+    pivot = eye + max(float(-eye @ forward), MIN_PIVOT_DISTANCE) * forward
+    yaw, pitch = np.deg2rad(np.asarray(orbit_deg, dtype=np.float64))
+    rotation = _rotation(np.array([0.0, 0.0, 1.0]), yaw) * _rotation(left, pitch)
+    moved = sapien.Pose(p=pivot) * rotation * sapien.Pose(p=-pivot) * pose
+    moved.set_p(moved.p + np.asarray(shift, dtype=np.float32))
+    return moved
+
+
+def _render_parts(actor: Any) -> list:
+    """The render-material carrying parts of every visual shape of a ManiSkill actor."""
+    parts = []
+    for entity in actor._objs:
+        body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
+        for shape in [] if body is None else body.render_shapes:
+            parts.extend(getattr(shape, "parts", [shape]))
+    return parts
+
+
+def _check_length(name: str, value: Sequence[float] | None, n: int, what: str) -> None:
+    if value is not None and len(value) != n:
+        raise ValueError(f"{name} must be {what} ({n} values), got {value!r}")
 
 
 class OODMixin:
-    """Adds the layout, object-property and scene perturbation families to a ManiSkill task."""
+    """Adds the OOD perturbation families (layout, object, scene, visual, camera, background) to
+    a ManiSkill task."""
 
     # (centre xy, half extents xy) of the in-distribution spawn rectangle of the primary actor
     ood_spawn: ClassVar[tuple[tuple[float, float], tuple[float, float]]] = ((0.0, 0.0), (0.1, 0.1))
@@ -51,6 +123,8 @@ class OODMixin:
     ood_ring_axes: ClassVar[tuple[int, ...]] = (0, 1)
     ood_free_axis_in_range: ClassVar[bool] = False
     supports_object_scale: ClassVar[bool] = False
+    # the camera the camera options move (the one ManiSkillEnv reads as ``pixels``)
+    ood_camera: ClassVar[str] = "base_camera"
 
     def __init__(
         self,
@@ -62,6 +136,10 @@ class OODMixin:
         num_distractors: int = 0,
         object_color: tuple[float, float, float, float] | None = None,
         light_scale: float = 1.0,
+        camera_shift: tuple[float, float, float] | None = None,
+        camera_orbit_deg: tuple[float, float] | None = None,
+        table_color: tuple[float, float, float, float] | None = None,
+        floor_color: tuple[float, float, float, float] | None = None,
         **kwargs: Any,
     ) -> None:
         if layout_scale < 1.0:
@@ -78,8 +156,11 @@ class OODMixin:
             raise ValueError(f"num_distractors must be >= 0, got {num_distractors}")
         if not light_scale > 0:
             raise ValueError(f"light_scale must be > 0, got {light_scale}")
-        if object_color is not None and len(object_color) != 4:
-            raise ValueError(f"object_color must be RGBA (4 values), got {object_color!r}")
+        _check_length("object_color", object_color, 4, "RGBA")
+        _check_length("table_color", table_color, 4, "RGBA")
+        _check_length("floor_color", floor_color, 4, "RGBA")
+        _check_length("camera_shift", camera_shift, 3, "(dx, dy, dz)")
+        _check_length("camera_orbit_deg", camera_orbit_deg, 2, "(yaw, pitch)")
         self.ood_options = {
             "layout_scale": float(layout_scale),
             "object_scale": float(object_scale),
@@ -88,6 +169,12 @@ class OODMixin:
             "num_distractors": int(num_distractors),
             "object_color": None if object_color is None else [float(c) for c in object_color],
             "light_scale": float(light_scale),
+            "camera_shift": None if camera_shift is None else [float(c) for c in camera_shift],
+            "camera_orbit_deg": (
+                None if camera_orbit_deg is None else [float(c) for c in camera_orbit_deg]
+            ),
+            "table_color": None if table_color is None else [float(c) for c in table_color],
+            "floor_color": None if floor_color is None else [float(c) for c in floor_color],
         }
         self.distractors: list = []
         super().__init__(*args, **kwargs)
@@ -108,6 +195,36 @@ class OODMixin:
 
     def _ood_before_load(self) -> None:
         """Hook run before the task builds its scene (e.g. to scale object sizes)."""
+
+    def _ood_background(self, option: str) -> Any:
+        """The actor that ``option`` (``"table_color"`` or ``"floor_color"``) paints (default:
+        the table or the ground of the task's ManiSkill ``TableSceneBuilder``)."""
+        scene = getattr(self, "table_scene", None)
+        if scene is None:
+            raise ValueError(f"{type(self).__name__} has no table_scene for {option}")
+        return scene.table if option == "table_color" else scene.ground
+
+    # ------------------------------------------------------------------------------ cameras
+    @property
+    def _default_sensor_configs(self) -> Any:
+        """The task's sensor configs, with the ``ood_camera`` moved by the camera options."""
+        configs = super()._default_sensor_configs
+        shift, orbit = self.ood_options["camera_shift"], self.ood_options["camera_orbit_deg"]
+        if shift is None and orbit is None:
+            return configs
+        configs = parse_camera_configs(configs)
+        if self.ood_camera not in configs:
+            raise ValueError(
+                f"{type(self).__name__} has no camera {self.ood_camera!r} to move "
+                f"(its cameras: {', '.join(configs)})"
+            )
+        camera = configs[self.ood_camera]
+        if camera.mount is not None:
+            raise ValueError(f"camera {self.ood_camera!r} is mounted; only fixed ones move")
+        configs[self.ood_camera] = dataclasses.replace(
+            camera, pose=moved_camera_pose(camera.pose, shift or (0, 0, 0), orbit or (0, 0))
+        )
+        return list(configs.values())
 
     # ------------------------------------------------------------------------------ loading
     def _load_scene(self, options: dict) -> None:
@@ -133,11 +250,16 @@ class OODMixin:
                         shape.set_physical_material(material)
         if opts["object_color"] is not None:
             for actor in self._ood_bodies():
-                for entity in actor._objs:
-                    body = entity.find_component_by_type(sapien.render.RenderBodyComponent)
-                    for shape in [] if body is None else body.render_shapes:
-                        for part in getattr(shape, "parts", [shape]):
-                            part.material.base_color = opts["object_color"]
+                for part in _render_parts(actor):
+                    part.material.base_color = opts["object_color"]
+        for option in ("table_color", "floor_color"):
+            if opts[option] is None:
+                continue
+            # Table top and floor are textured: drop the texture so the colour shows. Each
+            # load gets its own materials (the tables of other envs in the process keep theirs).
+            for part in _render_parts(self._ood_background(option)):
+                part.material.base_color_texture = None
+                part.material.base_color = opts[option]
         self.distractors = [
             actors.build_cube(
                 self.scene,
