@@ -15,30 +15,37 @@ NEW_SUITES = ("camera-shift", "camera-orbit", "table-color")
 RESETS = 2
 
 
-def first_frames(suite: str, **task_kwargs) -> dict[str, torch.Tensor]:
-    """``pixels``, ``observation`` and ``ee_pos`` after each of two seeded PickCube resets."""
-    env = ManiSkillEnv(
-        "PickCube",
-        suite,
-        obs_mode="rgb",
-        render_backend="cpu",
-        seed=0,
-        episode_length=4,
-        task_kwargs=task_kwargs,
-    )
+def first_frames(env: ManiSkillEnv) -> dict[str, torch.Tensor]:
+    """``pixels``, ``observation`` and ``ee_pos`` after each of two seeded resets."""
     frames = [env.reset() for _ in range(RESETS)]
-    env.close()
     return {k: torch.stack([f[k] for f in frames]) for k in ("pixels", "observation", "ee_pos")}
 
 
 @pytest.fixture(scope="module")
 def frames() -> dict[str, dict[str, torch.Tensor]]:
-    # "id-again" is built after the others: recolouring one env's table must not leak into
-    # the envs built later in the same process.
-    suites = ("id", *NEW_SUITES)
-    out = {s: first_frames(s) for s in suites}
-    out["floor"] = first_frames("id", floor_color=(0.8, 0.1, 0.8, 1.0))  # no suite uses it
-    out["id-again"] = first_frames("id")
+    """The first frames of PickCube (base seed 0) per suite, plus ``floor`` (the floor_color
+    option, which no suite uses) and ``id-again`` (an ``id`` env built after the others:
+    repainting one env's table must not leak into envs built later in the same process)."""
+    settings = [(s, s, {}) for s in ("id", *NEW_SUITES)]
+    settings += [("floor", "id", {"floor_color": (0.8, 0.1, 0.8, 1.0)}), ("id-again", "id", {})]
+    envs, out = [], {}
+    for key, suite, task_kwargs in settings:
+        envs.append(
+            ManiSkillEnv(
+                "PickCube",
+                suite,
+                obs_mode="rgb",
+                render_backend="cpu",
+                seed=0,
+                episode_length=4,
+                task_kwargs=task_kwargs,
+            )
+        )
+        out[key] = first_frames(envs[-1])
+    # Closed only now: while one env lives, the next reuses SAPIEN's renderer (~1 s per env
+    # instead of ~10 s for a fresh renderer on the CPU Vulkan device).
+    for env in envs:
+        env.close()
     return out
 
 
