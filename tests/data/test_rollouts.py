@@ -15,7 +15,6 @@ import torch
 from vlafail_rl.cli.collect import Calibrate
 from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, episode_seed, load_rollouts
 from vlafail_rl.detectors import LLMDStatistics, acc_scores
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 
 pytestmark = pytest.mark.slow
 
@@ -206,14 +205,3 @@ def test_replay_scoring_adds_baselines_equal_to_direct_calls(ckpt, tmp_path):
     assert "stac" in load_rollouts(out)[0].steps
     assert main(["score", "--rollouts", str(out), "--ckpt", str(path), "--detectors", "magic"]) == 2
     assert main(["score", "--rollouts", str(out), "--ckpt", str(path), "--detectors", "ace"]) == 2
-
-
-def test_rgb_policies_are_refused_before_anything_is_written(tmp_path):
-    cfg = FlowPolicyConfig(obs_dim=29, action_dim=4, width=32, depth=1, heads=2, image_size=64)
-    policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(64, 29), torch.randn(64, 4)))
-    save_policy(policy, tmp_path / "rgb")
-    with pytest.raises(ValueError, match="image policy"):
-        collect_rollouts(
-            CollectConfig(ckpt=tmp_path / "rgb", stats=tmp_path / "none", out=tmp_path / "r")
-        )
-    assert not (tmp_path / "r").exists()

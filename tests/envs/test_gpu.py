@@ -53,3 +53,19 @@ def test_fixed_horizon_and_chunk_outputs_on_gpu():
     assert td["next", "chunk_ee_pos"].shape == (4, 3, 16, 3)
     assert td["next", "done"][:, 1].all() and not td["next", "done"][:, 0].any()
     env.close()
+
+
+def test_end_on_success_in_batched_envs_terminates_exactly_the_succeeding_envs():
+    """Every env ends at its own first success (terminated) or at the horizon (truncated);
+    TorchRL resets only the envs that are done, so the others keep their episodes."""
+    env = make(8, episode_length=32, end_on_success=True)
+    td = env.rollout(12, break_when_any_done=False)  # random chunks, 3 episodes' worth
+    nxt = td["next"]
+    torch.testing.assert_close(nxt["terminated"], nxt["success"], rtol=0, atol=0)
+    assert not bool((nxt["terminated"] & nxt["truncated"]).any())
+    torch.testing.assert_close(nxt["done"], nxt["terminated"] | nxt["truncated"], rtol=0, atol=0)
+    # an env that is not done at query q keeps its episode seed at q + 1
+    kept = ~nxt["done"][:, :-1, 0]
+    seeds = td["episode_seed"][..., 0]
+    assert bool((seeds[:, 1:][kept] == seeds[:, :-1][kept]).all())
+    env.close()

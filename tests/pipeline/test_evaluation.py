@@ -23,7 +23,7 @@ from vlafail_rl.pipeline.config import (
     PipelineConfig,
 )
 from vlafail_rl.pipeline.evaluation import aggregate_seeds, evaluate_scores
-from vlafail_rl.pipeline.stages import _acc_variants, _thresholds_stage
+from vlafail_rl.pipeline.stages import _acc_variants, _thresholds_stage, acc_grid
 
 COLLECT30 = CollectSettings(calibration_rollouts=30)
 
@@ -110,10 +110,23 @@ def _brute_acc(chunks, r, overlap, v_min, alpha, vnorm):
 
 
 def test_acc_ablation_variants_follow_the_definition():
-    cfg = PipelineConfig(acc=ACCSettings(overlaps=(1, 3, 8), ema=0.8, v_min=1e-2))
+    acc = ACCSettings(overlaps=(1, 3, 8), ema=0.8, v_min=1e-2, ablation_v_min=(3e-3, "demos"),
+                      ablation_ema=(0.0, 0.5))  # fmt: skip
+    cfg = PipelineConfig(acc=acc)
     chunks = torch.randn(6, 16, 3, generator=torch.Generator().manual_seed(0)).double().cumsum(1)
-    out = _acc_variants(cfg, chunks, executed=8)
-    assert set(out) == {"acc_novnorm", "acc_O1", "acc_O3"}  # O = 8 = H - R is the default ACC
+    grid = acc_grid(cfg, {"v_min": 0.02})  # 0.02: what the demonstration rule gave
+    out = _acc_variants(cfg, chunks, 8, 1e-2, grid)
+    names = {g["name"] for g in grid}
+    assert len(names) == 2 * 2 * 2  # v_min x EMA factor x start
+    # O = 8 = H - R is the default ACC
+    assert set(out) == {"acc_novnorm", "acc_O1", "acc_O3"} | names
+    for g in grid:
+        want = np.array(_brute_acc(chunks, 8, 8, g["v_min"], g["ema"], True))
+        if g["start"] == "debiased":  # s^k / (1 - alpha^k), 0 at k = 0
+            k = np.arange(len(want))
+            want = np.where(k > 0, want / np.where(k > 0, 1 - g["ema"] ** k, 1.0), 0.0)
+        np.testing.assert_allclose(out[g["name"]].numpy(), want, rtol=1e-9, err_msg=g["name"])
+    assert {g["v_min"] for g in grid} == {3e-3, 0.02}
     np.testing.assert_allclose(
         out["acc_novnorm"].numpy(), _brute_acc(chunks, 8, 8, 1e-2, 0.8, False), rtol=1e-9
     )

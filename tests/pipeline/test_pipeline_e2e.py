@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from vlafail_rl.calibration import ThresholdSet, calibrate
 from vlafail_rl.data.rollouts import load_rollouts
@@ -184,6 +185,51 @@ def test_scores_are_the_live_ones_and_seeds_change_only_seeded_detectors(first):
     assert len(s0.calibration["llmd"]) == min(5, len(calib))
 
 
+def test_end_on_success_collection_is_the_fixed_horizon_one_cut_after_its_first_success(
+    first, tmp_path
+):
+    """The benchmark reads end-on-success from its fixed-horizon rollouts: on real rollouts
+    of the trained policy, collecting with protocol end-on-success (two workers, episodes of
+    different lengths) stores exactly the cut fixed-horizon episodes, every tensor."""
+    from vlafail_rl.data.protocols import end_on_success_view, first_success
+    from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
+
+    cfg, result = first
+    run = result["runs"][0]
+    fixed = load_rollouts(cfg.run_dir / "PushCube" / "rollouts-calibration")
+    acc = json.loads(fixed[0].meta["acc"])
+    collect_rollouts(
+        CollectConfig(
+            ckpt=Path(run["train"]["checkpoint"]),
+            stats=Path(run["llmd"]["seed0"]["path"]),
+            task="PushCube",
+            episodes=len(fixed),
+            out=tmp_path / "eos",
+            workers=2,
+            seed=int(fixed[0].meta["base_seed"]),
+            v_min=acc["v_min"],
+            acc_ema=acc["ema"],
+            acc_start=acc["start"],
+            protocol="end-on-success",
+        ),
+        progress=False,
+    )
+    ends = load_rollouts(tmp_path / "eos")
+    firsts = [first_success(e.steps["success"]) for e in fixed]
+    assert any(k is not None for k in firsts), "the tiny policy never succeeded"
+    assert any(k is None for k in firsts), "the tiny policy always succeeded"
+    queries = int(fixed[0].meta["horizon_queries"])
+    for f, e in zip(fixed, ends, strict=True):
+        view = end_on_success_view(f)
+        assert e.meta["protocol"] == "end-on-success" and e.seed == f.seed
+        assert e.success == view.success == (first_success(f.steps["success"]) is not None)
+        assert e.steps.keys() == view.steps.keys()
+        for key in e.steps:
+            assert torch.equal(e.steps[key], view.steps[key]), (e.index, key)
+        k = firsts[e.index]
+        assert e.steps["chunk"].shape[0] == (queries if k is None else k + 1)
+
+
 def test_second_run_recomputes_nothing(first):
     cfg, _ = first
     before = _files(cfg.run_dir)
@@ -225,6 +271,30 @@ def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
     assert ran == {"scores-seed0", "scores-seed1", "evaluate", "report"}
     back = run_pipeline(cfg)  # the original inputs again: recomputed, cache keys restored
     assert {n.split("/")[-1] for n, ev in back["events"] if ev == "ran"} == ran
+
+
+def test_vmin_comes_from_the_demonstrations_only(first):
+    """acc.v_min = "demos": the rule on the training demonstrations, and other test rollouts
+    (more of them) leave it, and the calibration, untouched."""
+    from vlafail_rl.data.demos import load_dataset
+    from vlafail_rl.detectors import vmin_from_demos
+
+    cfg, result = first
+    run = result["runs"][0]
+    data, _ = load_dataset(cfg.run_dir / "PushCube" / "demos" / "dataset")
+    want = vmin_from_demos(data["ee_pos"], 16, 8, lengths=data["demo_length"])
+    assert run["acc_vmin"]["v_min"] == want and "demos" in run["acc_vmin"]["rule"]
+    stored = json.loads(load_rollouts(run["tests"][0]["path"])[0].meta["acc"])
+    assert stored["v_min"] == want  # what collection used
+    more = run_pipeline(replace(cfg, collect=replace(cfg.collect, test_episodes=5)))
+    events = dict(more["events"])
+    assert events["PushCube/rollouts-test-id"] == "ran"
+    for stage in ("acc-vmin", "rollouts-calibration", "thresholds"):
+        assert events[f"PushCube/{stage}"] == "skipped", stage
+    assert more["runs"][0]["acc_vmin"]["v_min"] == want
+    doc = json.loads(Path(more["runs"][0]["metrics"]["path"]).read_text())
+    assert doc["acc_vmin"]["v_min"] == want
+    run_pipeline(cfg)  # restore the cache keys for the other tests
 
 
 def test_benchmark_script_publishes_the_cached_report(first, tmp_path):

@@ -316,12 +316,18 @@ def test_artifacts_checkpoint_statistics_thresholds_report_with_lineage(pipeline
 
 
 def _wandb_sync_dry_run(command: str) -> str:
+    """What W&B would upload for ``command``: ``wandb sync --dry-run``, or, from wandb 0.29
+    on (where ``wandb sync`` reroutes to ``wandb beta sync`` and lost ``--dry-run``), the
+    same with ``wandb beta sync``."""
     args = shlex.split(command)
     assert args[:2] == ["wandb", "sync"]
-    exe = Path(sys.executable).parent / "wandb"
-    out = subprocess.run(
-        [str(exe), "sync", "--dry-run", *args[2:]], capture_output=True, text=True, check=True
-    )
+    exe = str(Path(sys.executable).parent / "wandb")
+    out = subprocess.run([exe, "sync", "--dry-run", *args[2:]], capture_output=True, text=True)
+    if out.returncode != 0 and "No such option" in out.stderr:
+        out = subprocess.run(
+            [exe, "beta", "sync", "--dry-run", *args[2:]], capture_output=True, text=True
+        )
+    assert out.returncode == 0, out.stdout + out.stderr
     return out.stdout + out.stderr
 
 

@@ -24,20 +24,28 @@ PipelineCommand = Annotated[
 
 def main(cmd: PipelineConfig) -> None:
     from vlafail_rl.pipeline.run import run_pipeline
-    from vlafail_rl.report.tables import main_tables
 
     result = run_pipeline(cmd)
-    import json
-    from pathlib import Path
-
-    docs = [json.loads(Path(r["metrics"]["path"]).read_text()) for r in result["runs"]]
-    for table in main_tables(docs):
-        print(table.to_markdown() + "\n")
+    _print_tables(result)
     ran = [name for name, ev in result["events"] if ev == "ran"]
     print(f"Stages run: {len(ran)} of {len(result['events'])} (the rest were cached).")
     print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")
     if result["wandb_sync"]:
         print(f"W&B (offline): {result['wandb_sync']}")
+
+
+def _print_tables(result: dict) -> None:
+    """The headline tables (with the Time control), both protocols, and any Time warning."""
+    import json
+
+    from vlafail_rl.report.readings import protocol_tables, time_warnings
+    from vlafail_rl.report.tables import main_tables
+
+    docs = [json.loads(Path(r["metrics"]["path"]).read_text()) for r in result["runs"]]
+    for table in [*main_tables(docs), *protocol_tables(docs)]:
+        print(table.to_markdown() + "\n")
+    for line in time_warnings(docs):
+        print(line)
 
 
 @dataclass
@@ -54,15 +62,11 @@ class Report:
 
 
 def main_report(cmd: Report) -> None:
-    import json
 
     from vlafail_rl.pipeline.run import report_from_cache
-    from vlafail_rl.report.tables import main_tables
 
     result = report_from_cache(cmd.run_dir, cmd.tasks, cmd.out, cmd.figures)
-    docs = [json.loads(Path(r["metrics"]["path"]).read_text()) for r in result["runs"]]
-    for table in main_tables(docs):
-        print(table.to_markdown() + "\n")
+    _print_tables(result)
     if result["missing"]:
         print(f"Not finished (left out): {', '.join(result['missing'])}")
     print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")

@@ -11,13 +11,37 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-__all__ = ["BACKENDS", "OBS_MODES", "CollectConfig", "DemoConfig", "SyntheticConfig"]
+__all__ = [
+    "ACC_STARTS",
+    "BACKENDS",
+    "OBS_MODES",
+    "PROTOCOLS",
+    "CollectConfig",
+    "DemoConfig",
+    "SyntheticConfig",
+    "check_protocol",
+]
 
 BACKENDS = ("process", "ray")
+PROTOCOLS = ("fixed-horizon", "end-on-success")
+"""Episode protocols (see :mod:`vlafail_rl.data.protocols`)."""
+ACC_STARTS = ("zero", "debiased")
+"""ACC's EMA starts (see :func:`vlafail_rl.detectors.acc_scores`)."""
 RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
 OBS_MODES = ("state", "rgb")
 CAMERA_SIZE = 128
 """Side of the ManiSkill task cameras (``base_camera``) that ``rgb`` observations read."""
+
+
+def check_protocol(protocol: object, owner: str = "protocol") -> str:
+    """``protocol`` if it names an episode protocol.
+
+    Raises:
+        ValueError: quoting the bad value and naming the valid ones.
+    """
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"{owner} must be one of {', '.join(PROTOCOLS)}; got {protocol!r}")
+    return str(protocol)
 
 
 @dataclass(frozen=True)
@@ -111,6 +135,16 @@ class CollectConfig:
     """ACC's velocity floor (metres): below it, a chunk's motion range counts as this."""
     acc_ema: float = 0.9
     """ACC's smoothing factor (the EMA weight of the previous score; 0: raw scores)."""
+    acc_start: Literal["zero", "debiased"] = "zero"
+    """ACC's EMA start: zero (the paper's equation) or debiased (divided by 1 - ema^k)."""
+    protocol: Literal["fixed-horizon", "end-on-success"] = "fixed-horizon"
+    """Episode protocol: fixed-horizon (every episode runs to the horizon) or end-on-success
+    (an episode ends at its first success; a failure runs to the horizon)."""
+    obs_mode: Literal["state", "rgb"] | None = None
+    """The env's observations; None: what the policy reads (rgb for an image policy). A
+    mode the policy cannot read is an error naming both."""
+    image_size: int | None = None
+    """With rgb: the image side the policy must have been trained on (None: the policy's)."""
     backend: Literal["process", "ray"] = "process"
     """Where the workers run: process (local subprocesses) or ray (Ray actors, local or a
     cluster; needs 'pip install -e '.[distributed]'')."""
@@ -131,6 +165,15 @@ class CollectConfig:
             raise ValueError(
                 f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}"
             )
+        if self.acc_start not in ACC_STARTS:
+            raise ValueError(
+                f"acc_start must be one of {', '.join(ACC_STARTS)}; got {self.acc_start!r}"
+            )
+        check_protocol(self.protocol)
+        if self.obs_mode is not None and self.obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES} or None, got {self.obs_mode!r}")
+        if self.image_size is not None:
+            _check_image_size(self.image_size)
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
         if self.ray_address is not None and self.backend != "ray":

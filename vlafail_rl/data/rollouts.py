@@ -57,6 +57,7 @@ _STEP_KEYS = {
     "ee_pos": "ee_pos",
     ("next", "acc_raw"): "acc_raw",
     ("next", "fail_alarm"): "fail_alarm",
+    ("next", "success"): "success",
 }
 """What every episode file stores besides the live detectors' scores (see :func:`step_keys`)."""
 
@@ -102,13 +103,19 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
 
     c = cfg_dict
     env = ManiSkillEnv(
-        c["task"], c["suite"], chunk=ChunkConfig(c["H"], c["R"]), seed_schedule=schedule
+        c["task"],
+        c["suite"],
+        chunk=ChunkConfig(c["H"], c["R"]),
+        seed_schedule=schedule,
+        end_on_success=c["protocol"] == "end-on-success",
+        obs_mode=c["obs_mode"],
+        render_backend="cpu" if c["obs_mode"] == "rgb" else "none",
     )  # task and suite travel as specs: workers need not know the user's registrations
     # The driver loads and checks the statistics and thresholds once and ships the objects,
     # so workers (Ray nodes included) need no shared file system and read no file.
     stats: LLMDStatistics = c["stats"]
     stats.check_compatible(fingerprint=c["fingerprint"])
-    ctx = LiveContext(c["R"], c["H"], stats, {"v_min": c["v_min"], "ema": c["ema"]})
+    ctx = LiveContext(c["R"], c["H"], stats, c["acc"])
     # The live detectors travel with the config (a worker process has only the built-ins
     # registered); FAIL's alarm follows them.
     transforms = [d.make_live(ctx) for d in c["live"]]
@@ -192,6 +199,12 @@ def _write_episode(out: Path, index: int, traj: Any, meta: dict[str, str]) -> No
     for key, name in step_keys().items():
         if key in traj.keys(True):
             tensors[name] = traj.get(key).detach().cpu().float().contiguous()
+    size = int(meta.get("image_size", "0"))
+    if size and "pixels" in traj.keys():
+        from vlafail_rl.policies import resize_pixels
+
+        # what the policy saw at each query, once, at its own resolution (uint8)
+        tensors["pixels"] = resize_pixels(traj.get("pixels").detach().cpu(), size).contiguous()
     success = bool(traj.get(("next", "success"))[-1].reshape(-1)[0])
     seed = int(traj.get("episode_seed")[0].reshape(-1)[0])
     path = out / "episodes" / f"ep_{index:06d}.safetensors"
@@ -218,15 +231,15 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     out = check_output_dir(cfg.out, "--out")
     spec = get_task(cfg.task)
     get_suite(cfg.task, cfg.suite)
+    from vlafail_rl.policies import check_env_inputs
+
     policy, meta = load_chunked_policy(cfg.ckpt)
-    if "pixels" in policy.in_keys:
-        raise ValueError(
-            f"{cfg.ckpt} is an image policy (it reads {list(policy.in_keys)}); scored "
-            "collection supports state-observation policies only for now"
-        )
+    obs_mode, image_size = check_env_inputs(policy, cfg.obs_mode, cfg.image_size, cfg.ckpt)
+    get_suite(cfg.task, cfg.suite, obs_mode)  # visual suites need an image policy
     c = policy
     stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"])
     store_meta = collection_meta(cfg, spec.name, c, meta, stats)
+    store_meta.update(obs_mode=obs_mode, image_size=str(image_size))
     if thresholds is not None:
         store_meta["thresholds"] = thresholds.digest()
     with OutputLock(out, f"vlafail collect {spec.name}/{cfg.suite}"):
@@ -256,6 +269,7 @@ def collection_meta(
         "fingerprint": ckpt_meta["fingerprint"],
         "noise": cfg.noise,
         "horizon_queries": str(get_task(task).episode_length // policy.executed),
+        "protocol": cfg.protocol,
         "base_seed": str(cfg.seed),
         "llmd_stats": stats.digest(),
         "acc": json.dumps(acc_settings(cfg, policy.chunk_length), sort_keys=True),
@@ -266,7 +280,12 @@ def collection_meta(
 
 def acc_settings(cfg: CollectConfig, chunk_length: int) -> dict[str, Any]:
     """The ACC settings scores (and so thresholds) depend on."""
-    return {"chunk_length": chunk_length, "v_min": cfg.v_min, "ema": cfg.acc_ema}
+    return {
+        "chunk_length": chunk_length,
+        "v_min": cfg.v_min,
+        "ema": cfg.acc_ema,
+        "start": cfg.acc_start,
+    }
 
 
 def threshold_binding(episode_meta: dict[str, str]) -> dict[str, Any]:
@@ -345,8 +364,9 @@ def _collect(
         "stats": stats,
         "fingerprint": fingerprint,
         "thresholds": thresholds,
-        "v_min": cfg.v_min,
-        "ema": cfg.acc_ema,
+        "acc": {"v_min": cfg.v_min, "ema": cfg.acc_ema, "start": cfg.acc_start},
+        "protocol": cfg.protocol,
+        "obs_mode": store_meta["obs_mode"],
         "live": detectors("live"),
         "fail_members": fail_members(),
     }
@@ -355,6 +375,9 @@ def _collect(
         for a in assignment
     ]
     actor = PolicyActor(policy, noise=cfg.noise)
+    # Episodes have at most `queries` frames (exactly that at a fixed horizon, where each
+    # batch holds one whole episode per worker), so `total` frames let every worker finish
+    # its `per_worker` episodes; with end-on-success the loop stops as soon as all are stored.
     total = w * per_worker * queries
     quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
     if cfg.backend == "ray":
@@ -382,22 +405,65 @@ def _collect(
         unit="ep",
         enabled=progress,
     )
+    wanted = set(todo)
+    splitter = _EpisodeSplitter(w, queries)
     try:
         for batch in collector:
-            rows = batch.reshape(-1, queries) if batch.ndim == 1 else batch
-            for traj in rows.unbind(0):
-                seeds = traj.get("episode_seed").reshape(-1)
-                if not bool((seeds == seeds[0]).all()) or not bool(traj.get(("next", "done"))[-1]):
-                    raise RuntimeError("a collected batch is not one whole episode; this is a bug")
-                index = seed_to_index[int(seeds[0])]
-                if index < cfg.episodes:
+            for traj in splitter.episodes(batch):
+                index = seed_to_index.get(int(traj.get("episode_seed").reshape(-1)[0]))
+                if index in wanted:
                     _write_episode(out, index, traj, store_meta)
+                    wanted.discard(index)
                     bar.update(1)
+            if not wanted:
+                break
     finally:
         from vlafail_rl.data.collectors import close_collector
 
         close_collector(collector)  # also its weight-sync schemes: see data/collectors.py
         bar.close()
+    if wanted:
+        raise RuntimeError(
+            f"the collector stopped before episodes {sorted(wanted)} were complete; this is a bug"
+        )
+
+
+class _EpisodeSplitter:
+    """Whole episodes from a collector's batches, whatever their lengths.
+
+    A batch holds ``frames`` consecutive steps of each of ``workers`` envs (``[W, frames]``,
+    or ``[W * frames]`` concatenated); an episode ends at a step whose ``("next", "done")``
+    is set and may continue into the next batch, so each worker's unfinished tail is kept
+    until its end arrives.
+    """
+
+    def __init__(self, workers: int, frames: int) -> None:
+        self.workers = workers
+        self.frames = frames
+        self._tails: list[Any] = [None] * workers
+
+    def episodes(self, batch: Any) -> list[Any]:
+        from tensordict import TensorDictBase
+
+        rows = batch.reshape(self.workers, -1) if batch.ndim == 1 else batch
+        if rows.shape[0] != self.workers:
+            raise RuntimeError(f"a batch of shape {tuple(batch.shape)} for {self.workers} workers")
+        out = []
+        for w, row in enumerate(rows.unbind(0)):
+            tail: TensorDictBase | None = self._tails[w]
+            if tail is not None:
+                row = torch.cat([tail, row], 0)
+            ends = row.get(("next", "done")).reshape(row.shape[0], -1)[:, 0].nonzero().flatten()
+            start = 0
+            for end in ends.tolist():
+                traj = row[start : end + 1]
+                seeds = traj.get("episode_seed").reshape(-1)
+                if not bool((seeds == seeds[0]).all()) or traj.shape[0] > self.frames:
+                    raise RuntimeError("a collected trajectory is not one episode; this is a bug")
+                out.append(traj)
+                start = end + 1
+            self._tails[w] = row[start:] if start < row.shape[0] else None
+        return out
 
 
 _SAME_COLLECTION = (
@@ -407,6 +473,9 @@ _SAME_COLLECTION = (
     "noise",
     "base_seed",
     "horizon_queries",
+    "protocol",
+    "obs_mode",
+    "image_size",
     "llmd_stats",
     "acc",
     "thresholds",

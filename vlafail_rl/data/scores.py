@@ -26,7 +26,10 @@ class TaskScores:
             episodes (in collection order).
         test: detector -> per-episode score arrays of the test episodes.
         failed: per test episode, whether it failed.
-        test_meta: per test episode, ``{"suite", "index", "seed", "success"}``.
+        test_meta: per test episode, ``{"suite", "index", "seed", "success"}`` and, from
+            version 0.4, ``"length"``, ``"horizon_queries"`` and ``"first_success"`` (the
+            first successful query, None if none), which the protocol readings need.
+        calibration_meta: the same per calibration episode.
     """
 
     def __init__(
@@ -34,10 +37,12 @@ class TaskScores:
         calibration: dict[str, list[np.ndarray]],
         test: dict[str, list[np.ndarray]],
         test_meta: list[dict[str, Any]],
+        calibration_meta: list[dict[str, Any]] | None = None,
     ) -> None:
         self.calibration = calibration
         self.test = test
         self.test_meta = test_meta
+        self.calibration_meta = calibration_meta or []
         self.failed = np.array([not m["success"] for m in test_meta], dtype=bool)
 
 
@@ -69,13 +74,12 @@ def load_scores(path: str | Path) -> TaskScores:
         raise ValueError(f"scores file {path} is corrupt or malformed: {err!r}") from None
     calibration: dict[str, list[np.ndarray]] = {}
     test: dict[str, list[np.ndarray]] = {}
-    test_meta = []
+    test_meta, calibration_meta = [], []
     for k, m in enumerate(meta):
         target = calibration if m["split"] == "calibration" else test
         prefix = f"{k}/"
         for key, v in tensors.items():
             if key.startswith(prefix):
                 target.setdefault(key[len(prefix) :], []).append(v.numpy())
-        if m["split"] == "test":
-            test_meta.append(m)
-    return TaskScores(calibration, test, test_meta)
+        (test_meta if m["split"] == "test" else calibration_meta).append(m)
+    return TaskScores(calibration, test, test_meta, calibration_meta)

@@ -38,6 +38,7 @@ __getattr__, __dir__ = lazy_exports(
         "register_detector": "registry",
         "sample_diff_inputs": "baselines",
         "stac_scores": "baselines",
+        "time_control": "registry",
         "unregister_detector": "registry",
         "vmin_from_demos": "acc",
     },
@@ -69,6 +70,7 @@ __all__ = [
     "register_detector",
     "sample_diff_inputs",
     "stac_scores",
+    "time_control",
     "unregister_detector",
     "vmin_from_demos",
 ]

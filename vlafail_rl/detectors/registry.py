@@ -17,6 +17,10 @@ Kinds:
 - ``"replay"``: computed offline on stored episodes by re-querying the policy
   (:func:`vlafail_rl.data.replay.replay_scores`); ``replay(ctx)`` returns ``[T]`` scores.
 - ``"fused"``: FAIL, the OR (online) / rank fusion (offline) of the ``fail_member`` detectors.
+- ``"control"``: a reference score that is not a detector, computed from an episode's length
+  alone (``control(length, horizon_queries) -> [length]``); reported beside the detectors,
+  never ranked among them. The built-in ``time`` (elapsed fraction of the horizon) shows how
+  much the episode length alone tells about the label.
 
 This module is pure Python: factories import what they need when called. Collection ships
 the live entries to its worker processes, so with ``workers > 1`` a live detector's
@@ -38,12 +42,13 @@ __all__ = [
     "fail_scores",
     "get_detector",
     "register_detector",
+    "time_control",
     "title",
     "unregister_detector",
 ]
 
-Kind = Literal["live", "replay", "fused"]
-_KINDS = ("live", "replay", "fused")
+Kind = Literal["live", "replay", "fused", "control"]
+_KINDS = ("live", "replay", "fused", "control")
 
 
 @dataclass(frozen=True)
@@ -54,7 +59,7 @@ class LiveContext:
     chunk_length: int
     llmd_stats: Any = None
     acc_settings: dict[str, Any] = field(default_factory=dict)
-    """ACC's ``v_min`` and smoothing factor ``ema``."""
+    """ACC's ``v_min``, smoothing factor ``ema`` and EMA ``start``."""
 
 
 @dataclass(frozen=True)
@@ -73,6 +78,7 @@ class Detector:
         make_live: for live detectors, ``LiveContext -> TorchRL transform``.
         replay: for replay detectors, ``ReplayContext -> [T] scores`` (see
             :mod:`vlafail_rl.data.replay`).
+        control: for controls, ``(length, horizon_queries) -> [length] scores``.
         uses_samples: a replay detector that reads the shared sampled chunks (ACE, STAC).
         needs: optional policy capabilities it needs (e.g. ``("flow_loss",)``).
         description: one line for help texts and the docs.
@@ -88,6 +94,7 @@ class Detector:
     live_key: str | None = None
     make_live: Callable[[LiveContext], Any] | None = None
     replay: Callable[[Any], Any] | None = None
+    control: Callable[[int, int], Any] | None = None
     uses_samples: bool = False
     needs: tuple[str, ...] = ()
     description: str = ""
@@ -101,6 +108,8 @@ class Detector:
             raise ValueError(f"live detector {self.name!r} needs live_key and make_live")
         if self.kind == "replay" and self.replay is None:
             raise ValueError(f"replay detector {self.name!r} needs a replay function")
+        if self.kind == "control" and self.control is None:
+            raise ValueError(f"control {self.name!r} needs a control function")
 
 
 _REGISTRY: dict[str, Detector] = {}
@@ -137,9 +146,12 @@ def detectors(kind: Kind | Iterable[Kind] | None = None) -> list[Detector]:
         ['acc', 'llmd']
         >>> [d.name for d in detectors()]
         ['ace', 'diff', 'stac', 'acc', 'llmd', 'fail']
+        >>> [d.name for d in detectors("control")]
+        ['time']
     """
     _builtin()
-    kinds = set(_KINDS if kind is None else ([kind] if isinstance(kind, str) else kind))
+    detector_kinds = ("live", "replay", "fused")  # None: the detectors, not the controls
+    kinds = set(detector_kinds if kind is None else ([kind] if isinstance(kind, str) else kind))
     return sorted((d for d in _REGISTRY.values() if d.kind in kinds), key=lambda d: d.order)
 
 
@@ -185,7 +197,12 @@ def _acc_live(ctx: LiveContext) -> Any:
     from vlafail_rl.transforms import ACCScore
 
     s = ctx.acc_settings
-    return ACCScore(executed=ctx.executed, v_min=s.get("v_min", 1e-3), alpha=s.get("ema", 0.9))
+    return ACCScore(
+        executed=ctx.executed,
+        v_min=s.get("v_min", 1e-3),
+        alpha=s.get("ema", 0.9),
+        start=s.get("start", "zero"),
+    )
 
 
 def _ace_replay(ctx: Any) -> Any:
@@ -200,6 +217,21 @@ def _stac_replay(ctx: Any) -> Any:
     from vlafail_rl.detectors.baselines import stac_scores
 
     return stac_scores(ctx.sampled(), executed=ctx.policy.executed)
+
+
+def time_control(length: int, horizon_queries: int) -> Any:
+    """The Time control: after query ``k`` (0-based), the elapsed fraction of the horizon,
+    ``(k + 1) / horizon_queries``; it knows nothing but how long the episode has run.
+
+    Example:
+        >>> time_control(3, 12).tolist()
+        [0.08333333333333333, 0.16666666666666666, 0.25]
+    """
+    import numpy as np
+
+    if horizon_queries < 1 or not 0 <= length <= horizon_queries:
+        raise ValueError(f"need 0 <= length <= horizon_queries, got {length}, {horizon_queries}")
+    return np.arange(1, length + 1, dtype=np.float64) / horizon_queries
 
 
 def _diff_replay(ctx: Any) -> Any:
@@ -226,6 +258,9 @@ _BUILTIN = (
              make_live=_llmd_live, description="last-layer Mahalanobis distance"),
     Detector("fail", "FAIL", "fused", 60, "#e15759", calibrated=False,
              description="LLMD OR ACC (online), their rank fusion (offline)"),
+    Detector("time", "Time (control)", "control", 90, "#bab0ac", calibrated=False,
+             control=time_control,
+             description="elapsed fraction of the horizon: a length-leak control, not ranked"),
 )  # fmt: skip
 
 

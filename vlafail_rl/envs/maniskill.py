@@ -5,8 +5,14 @@
 ``ParallelEnv`` or collector workers; on the GPU simulator (``physx_cuda``) one instance holds
 ``num_envs`` environments (``batch_size=[num_envs]``) with partial resets by env index.
 
-Episodes have a fixed horizon and end only there (``truncated``), never at success, so episode
-length leaks nothing about the outcome; ``success`` at the final step is the label.
+Two episode protocols (``end_on_success``):
+
+- **fixed horizon** (the default): an episode ends only at its horizon (``truncated``), never
+  at success, so its length leaks nothing about the outcome; ``success`` at the final step is
+  the label;
+- **end on success** (how LIBERO and ManiSkill's own evaluation run): an episode ends at the
+  first step whose ``success`` is true (``terminated``; with chunks, success is read after
+  each policy query's R actions), and a failure runs to the horizon (``truncated``).
 
 With a :class:`~vlafail_rl.envs.chunking.ChunkConfig` the action is a whole chunk
 ``[*, H, D]``: one TorchRL step is one policy query, executing the chunk's first R actions.
@@ -104,6 +110,8 @@ class ManiSkillEnv(EnvBase):
         seed_schedule: explicit ManiSkill seeds for the successive episodes of a single env
             (e.g. a collection's assignment of episodes to workers); once used up, resets
             continue with the derived seeds.
+        end_on_success: end an episode at its first success (``terminated=True``) instead of
+            running every episode to the horizon (see the module docstring).
 
     Example:
         >>> env = ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0)
@@ -138,6 +146,7 @@ class ManiSkillEnv(EnvBase):
         chunk_ee_pos_key: str = "chunk_ee_pos",
         task_kwargs: dict[str, Any] | None = None,
         seed_schedule: list[int] | None = None,
+        end_on_success: bool = False,
         horizon: int | None = None,
     ) -> None:
         if horizon is not None:
@@ -171,6 +180,9 @@ class ManiSkillEnv(EnvBase):
                 f"(R={chunk.executed}) "
                 "so that every env reaches its horizon at a policy query"
             )
+        if not isinstance(end_on_success, bool):
+            raise ValueError(f"end_on_success must be True or False, got {end_on_success!r}")
+        self.end_on_success = end_on_success
         self.obs_mode = obs_mode
         self.sim_backend = sim_backend
         self.num_envs = num_envs
@@ -384,11 +396,15 @@ class ManiSkillEnv(EnvBase):
                 chunk_pos = obs["ee_pos"].unsqueeze(-2).expand(-1, self.chunk.chunk_length, 3)
             out[k["chunk_ee_pos"]] = self._shape(chunk_pos.contiguous())
         truncated = (self._elapsed >= self.episode_length).reshape(self.num_envs, 1)
+        terminated = torch.zeros_like(truncated)
         if reset:
             truncated = torch.zeros_like(truncated)
+        elif self.end_on_success:
+            terminated = success.bool().reshape(self.num_envs, 1).to(truncated.device)
+            truncated = truncated & ~terminated
         out["truncated"] = self._shape(truncated)
-        out["terminated"] = torch.zeros_like(out["truncated"])
-        out["done"] = out["truncated"].clone()
+        out["terminated"] = self._shape(terminated)
+        out["done"] = self._shape(truncated | terminated)
         if reward is not None:
             out["reward"] = self._shape(reward.float().reshape(self.num_envs, 1))
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
@@ -476,6 +492,7 @@ class ManiSkillEnv(EnvBase):
             "obs_mode": self.obs_mode,
             "sim_backend": self.sim_backend,
             "episode_length": self.episode_length,
+            "end_on_success": self.end_on_success,
             "chunk": None if self.chunk is None else [self.chunk.chunk_length, self.chunk.executed],
         }
 

@@ -83,22 +83,44 @@ class LLMDSettings:
             raise ValueError(f"llmd.lam must be >= 0, got {self.lam!r}")
 
 
+VMIN_RULE = "demos"
+"""``acc.v_min = "demos"``: the median per-dimension span of the demonstrations' moving
+overlap windows (:func:`vlafail_rl.detectors.vmin_from_demos`), computed once per task."""
+
+
 @dataclass
 class ACCSettings:
     """Action-chunk consistency."""
 
-    v_min: float = 1e-3
-    """Velocity floor (metres): a chunk's motion range below it counts as v_min."""
+    v_min: float | Literal["demos"] = VMIN_RULE
+    """Velocity floor (metres): a chunk's motion range below it counts as v_min. "demos"
+    (the default) computes it from the task's training demonstrations (the median span of
+    their moving overlap windows); a number fixes it."""
     ema: float = 0.9
     """Smoothing factor: the weight of the previous smoothed score (0: raw scores)."""
+    start: Literal["zero", "debiased"] = "zero"
+    """EMA start: zero (the paper's equation as written) or debiased (divided by 1 - ema^k)."""
     overlaps: tuple[int, ...] = (1, 2, 4)
     """Overlap sizes O of the ablation (the default O = H - R is always included)."""
+    ablation_v_min: tuple[float | Literal["demos"], ...] = (1e-3, 1e-2, VMIN_RULE)
+    """v_min values of the ACC ablation grid (with every ablation_ema and both starts)."""
+    ablation_ema: tuple[float, ...] = (0.0, 0.5, 0.9)
+    """Smoothing factors of the ACC ablation grid."""
 
     def __post_init__(self) -> None:
-        if not self.v_min > 0:
-            raise ValueError(f"acc.v_min must be a positive number (metres), got {self.v_min!r}")
-        if not 0.0 <= self.ema < 1.0:
-            raise ValueError(f"acc.ema must lie in [0, 1), got {self.ema!r}")
+        for name, v in [("v_min", self.v_min)] + [
+            ("ablation_v_min", v) for v in self.ablation_v_min
+        ]:
+            if v != VMIN_RULE and (isinstance(v, (bool, str)) or not v > 0):
+                raise ValueError(
+                    f"acc.{name} must be a positive number (metres) or {VMIN_RULE!r} (from the "
+                    f"demonstrations), got {v!r}"
+                )
+        for name, a in [("ema", self.ema)] + [("ablation_ema", a) for a in self.ablation_ema]:
+            if isinstance(a, (bool, str)) or not 0.0 <= a < 1.0:
+                raise ValueError(f"acc.{name} must lie in [0, 1), got {a!r}")
+        if self.start not in ("zero", "debiased"):
+            raise ValueError(f"acc.start must be one of zero, debiased; got {self.start!r}")
         if any(isinstance(o, bool) or not isinstance(o, int) or o < 1 for o in self.overlaps):
             raise ValueError(f"acc.overlaps must be positive ints, got {self.overlaps!r}")
 
@@ -175,7 +197,13 @@ class PipelineConfig:
     """
 
     tasks: tuple[str, ...] = ("PickCube",)
-    """Tasks to run (state observations)."""
+    """Tasks to run."""
+    obs_mode: Literal["state", "rgb"] = "state"
+    """The policy's observations: state vectors, or camera images plus the robot state (rgb:
+    demos record images, the policy gets an image encoder, the image-only suites apply)."""
+    image_size: int = 64
+    """With obs_mode rgb: the image side the policy sees (the 128 x 128 camera image is
+    area-downsampled to it); a multiple of 8 up to 128."""
     run_dir: Path = Path("runs/pipeline/default")
     """Where every stage writes its output (and its cache key)."""
     demo_root: Path | None = None
@@ -192,6 +220,11 @@ class PipelineConfig:
     """Weights & Biases: offline (default; the sync command is printed), online or disabled."""
     figures: bool = True
     """Render the report's PNG figures (matplotlib)."""
+    protocol: Literal["fixed-horizon", "end-on-success"] = "fixed-horizon"
+    """The episode protocol of the headline tables: fixed-horizon (every episode runs to the
+    horizon) or end-on-success (an episode ends at its first success). Rollouts are collected
+    at the fixed horizon and read under both protocols (an end-on-success episode is the
+    fixed-horizon one cut after its first success); the report shows both."""
     demos: DemoSettings = field(default_factory=DemoSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     llmd: LLMDSettings = field(default_factory=LLMDSettings)
@@ -202,6 +235,14 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
+        from vlafail_rl.data.config import OBS_MODES, _check_image_size, check_protocol
+
+        check_protocol(self.protocol)
+        if self.obs_mode not in OBS_MODES:
+            raise ValueError(
+                f"obs_mode must be one of {', '.join(OBS_MODES)}; got {self.obs_mode!r}"
+            )
+        _check_image_size(self.image_size)
         if not self.tasks:
             raise ValueError("tasks names no task")
         _positive("pipeline", seeds=self.seeds)
@@ -224,13 +265,15 @@ class PipelineConfig:
         for task in self.tasks:
             get_task(task)
             for suite in self.collect.suites:
-                get_suite(task, suite)
+                get_suite(task, suite, self.obs_mode)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
 PRESET_DESCRIPTIONS = {
+    "rgb-quick": "image observations: PickCube with an image policy, the physical suites and "
+    "the image-only ones (recolor, dim, camera, table colour); tens of minutes on 2 cores",
     "quick": "what 'make demo' runs: PickCube end to end in minutes on a 2-core machine",
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
@@ -246,6 +289,21 @@ PRESETS: dict[str, PipelineConfig] = {
         demos=DemoSettings(num=100, workers=2),
         train=TrainSettings(steps=2500, eval_episodes=10),
         collect=CollectSettings(calibration_rollouts=30, test_episodes=10, workers=2),
+        calibration=CalibrationSettings(sizes=(20,)),
+    ),
+    # Image observations: the quick run with camera images (64 x 64 from the 128 x 128
+    # camera), on a subset of suites covering physical, visual, camera and background shifts.
+    "rgb-quick": PipelineConfig(
+        run_dir=Path("runs/pipeline/rgb-quick"),
+        obs_mode="rgb",
+        demos=DemoSettings(num=100, workers=2),
+        train=TrainSettings(steps=2500, eval_episodes=10),
+        collect=CollectSettings(
+            calibration_rollouts=30,
+            test_episodes=10,
+            workers=2,
+            suites=("id", "layout", "heavy", "recolor", "dim", "camera-orbit", "table-color"),
+        ),
         calibration=CalibrationSettings(sizes=(20,)),
     ),
     # The paper-style run: defaults everywhere.

@@ -1,13 +1,18 @@
-"""The evaluate stage: every metric of every detector on a task, per seed and over seeds.
+"""The evaluate stage: every metric of every detector on a task, per seed and over seeds,
+under each episode protocol.
 
 Thresholds are calibrated (constant conformal band) on the successful ID calibration
 episodes, for each calibration-set size in ``calibration_sizes`` (the first ``n``
 successful episodes); the largest size gives the main thresholded table. The test set pools
-the ID test rollouts and every OOD suite's; an episode's label is failure at the horizon.
+the ID test rollouts and every OOD suite's. Each protocol (:mod:`vlafail_rl.pipeline.readings`)
+labels, cuts and calibrates the same stored scores its own way; ``cfg.protocol`` gives the
+headline tables, and every protocol's reading adds the Time control, the common-prefix
+reading, recall per suite and the ACC ablation grid.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -22,8 +27,18 @@ from vlafail_rl.metrics.confidence import seed_confidence_interval
 from vlafail_rl.metrics.summary import evaluate_detectors
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
+from vlafail_rl.pipeline.readings import (
+    ProtocolView,
+    available_protocols,
+    common_prefix,
+    per_suite_recall,
+    protocol_view,
+    time_scores,
+)
 
-__all__ = ["aggregate_seeds", "evaluate_scores", "evaluate_stage"]
+__all__ = ["aggregate_seeds", "evaluate_scores", "evaluate_stage", "evaluate_view"]
+
+logger = logging.getLogger(__name__)
 
 
 def _main_detectors(available: Sequence[str]) -> list[str]:
@@ -74,6 +89,44 @@ def evaluate_scores(
     }
 
 
+def evaluate_view(
+    view: ProtocolView, alpha: float, calibration_sizes: Sequence[int]
+) -> dict[str, Any]:
+    """:func:`evaluate_scores` of one protocol's reading, plus ``"time"`` (the Time control's
+    AUCPR and AUCPDT), ``"prefix"`` (threshold-free metrics on the common prefix, with
+    ``"prefix_length"``), ``"per_suite"`` (:func:`per_suite_recall` at the largest size's
+    thresholds) and ``"acc_grid"`` (ACC alone and FAIL with that ACC, per grid entry)."""
+    grid = [d for d in view.test if d.startswith("accgrid:")]
+    base = {d: v for d, v in view.test.items() if d not in grid}
+    out = evaluate_scores(view.calibration, base, view.failed, alpha, calibration_sizes)
+    time = time_scores(view)
+    out["time"] = evaluate_detectors({"time": time}, view.failed)["time"]
+    main = _main_detectors(list(base))
+    prefix, length = common_prefix({**{d: base[d] for d in main}, "time": time})
+    out["prefix"] = evaluate_detectors(
+        {d: prefix[d] for d in [*main, "time"]}, view.failed, fail_scores=fail_scores(prefix),
+        fail_members=fail_members(),
+    )  # fmt: skip
+    out["prefix_length"] = length
+    largest = str(max(calibration_sizes))
+    out["per_suite"] = per_suite_recall(view, out["thresholds"][largest], fail_members())
+    rows: dict[str, Any] = {}
+    n = out["num_calibration"][largest]
+    for g in grid:
+        scores = {**{m: base[m] for m in fail_members()}, "acc": view.test[g]}
+        cal = {
+            **{m: view.calibration[m][:n] for m in fail_members()},
+            "acc": view.calibration[g][:n],
+        }
+        ts = calibrate(cal, alpha, fail_members=fail_members())
+        r = evaluate_detectors(
+            scores, view.failed, {m: ts[m] for m in scores}, fail_scores(scores), fail_members()
+        )
+        rows[g] = {"acc": r["acc"], "fail": r["fail"]}
+    out["acc_grid"] = rows
+    return out
+
+
 def _value(v: Any) -> float:
     return math.nan if v is None else float(v)
 
@@ -95,6 +148,41 @@ def aggregate_seeds(per_seed: Sequence[dict[str, dict[str, float]]]) -> dict[str
     return out
 
 
+def _aggregate_nested(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """:func:`aggregate_seeds` one level down (``group -> detector -> metric``)."""
+    return {g: aggregate_seeds([s[g] for s in per_seed]) for g in per_seed[0]}
+
+
+def _reading(view: ProtocolView, seeds: list[dict[str, Any]]) -> dict[str, Any]:
+    """One protocol's part of ``metrics.json``: every seed's metrics and their aggregates."""
+    suites: dict[str, dict[str, float]] = {}
+    for suite, failed in zip(view.suites, view.failed, strict=True):
+        row = suites.setdefault(suite, {"episodes": 0, "success_rate": 0.0})
+        row["episodes"] += 1
+        row["success_rate"] += float(not failed)
+    for row in suites.values():
+        row["success_rate"] /= row["episodes"]
+    return {
+        "num_failed": int(view.failed.sum()),
+        "suites": suites,
+        "num_calibration": seeds[0]["num_calibration"],
+        "thresholds": seeds[0]["thresholds"],
+        "summary": aggregate_seeds([s["rows"] for s in seeds]),
+        "by_size": {
+            n: aggregate_seeds([s["by_size"][n] for s in seeds]) for n in seeds[0]["by_size"]
+        },
+        "ablations": seeds[0]["ablations"],
+        "time": aggregate_seeds([{"time": s["time"]} for s in seeds])["time"],
+        "prefix": aggregate_seeds([s["prefix"] for s in seeds]),
+        "prefix_length": seeds[0]["prefix_length"],
+        "per_suite": _aggregate_nested([s["per_suite"] for s in seeds]),
+        "acc_grid": _aggregate_nested([s["acc_grid"] for s in seeds])
+        if seeds[0]["acc_grid"]
+        else {},
+        "seeds": seeds,
+    }
+
+
 def evaluate_stage(
     cfg: PipelineConfig, task: str, scores: list[dict[str, Any]], cache: StageCache
 ) -> dict[str, Any]:
@@ -105,50 +193,55 @@ def evaluate_stage(
         "scores": [s["key"] for s in scores],
         "alpha": cfg.calibration.cp_alpha,
         "calibration_sizes": list(cfg.calibration.sizes),
+        "protocol": cfg.protocol,
+        "readings": 2,  # the version of what this stage computes
     }
 
     def make(d: Path) -> dict[str, Any]:
-        seeds = []
-        test_meta: list[dict[str, Any]] = []
-        for s in scores:
-            ts = load_scores(s["path"])
-            test_meta = ts.test_meta
-            if ts.failed.all() or not ts.failed.any():
-                raise RuntimeError(
-                    f"{task}: the {ts.failed.size} test episodes are all "
-                    f"{'failures' if ts.failed.all() else 'successes'}; failure-detection "
-                    "metrics need both (more test episodes or harder suites)"
-                )
-            seeds.append(
-                evaluate_scores(
-                    ts.calibration,
-                    ts.test,
-                    ts.failed,
-                    cfg.calibration.cp_alpha,
-                    cfg.calibration.sizes,
-                )
+        loaded = [load_scores(s["path"]) for s in scores]
+        metas = [*loaded[0].calibration_meta, *loaded[0].test_meta]
+        protocols = available_protocols(metas)
+        if cfg.protocol not in protocols:
+            raise RuntimeError(
+                f"{task}: the stored scores cannot be read under protocol {cfg.protocol!r} "
+                "(they lack per-step success); rerun the collection stages with this version"
             )
-        suites: dict[str, dict[str, float]] = {}
-        for m in test_meta:
-            row = suites.setdefault(m["suite"], {"episodes": 0, "success_rate": 0.0})
-            row["episodes"] += 1
-            row["success_rate"] += float(m["success"])
-        for row in suites.values():
-            row["success_rate"] /= row["episodes"]
+        readings: dict[str, Any] = {}
+        skipped: dict[str, str] = {}
+        for protocol in protocols:
+            seeds = []
+            for ts in loaded:
+                view = protocol_view(
+                    ts.calibration, ts.calibration_meta, ts.test, ts.test_meta, protocol
+                )
+                if view.failed.all() or not view.failed.any():
+                    why = (
+                        f"{task} ({protocol}): the {view.failed.size} test episodes are all "
+                        f"{'failures' if view.failed.all() else 'successes'}; failure-detection "
+                        "metrics need both (more test episodes or harder suites)"
+                    )
+                    if protocol == cfg.protocol:
+                        raise RuntimeError(why)
+                    logger.warning("%s: this reading is left out", why)
+                    skipped[protocol] = why
+                    break
+                seeds.append(evaluate_view(view, cfg.calibration.cp_alpha, cfg.calibration.sizes))
+            if protocol not in skipped:
+                readings[protocol] = _reading(view, seeds)
+        head = readings[cfg.protocol]
         doc = {
             "task": task,
-            "num_seeds": len(seeds),
-            "num_test": len(test_meta),
-            "num_failed": int(sum(not m["success"] for m in test_meta)),
-            "suites": suites,
-            "num_calibration": seeds[0]["num_calibration"],
-            "thresholds": seeds[0]["thresholds"],
-            "summary": aggregate_seeds([s["rows"] for s in seeds]),
-            "by_size": {
-                n: aggregate_seeds([s["by_size"][n] for s in seeds]) for n in seeds[0]["by_size"]
-            },
-            "ablations": seeds[0]["ablations"],
-            "seeds": seeds,
+            "protocol": cfg.protocol,
+            "protocols": list(readings),
+            "skipped_protocols": skipped,
+            "num_seeds": len(loaded),
+            "num_test": len(loaded[0].test_meta),
+            **{k: head[k] for k in ("num_failed", "suites", "num_calibration", "thresholds")},
+            "summary": head["summary"],
+            "by_size": head["by_size"],
+            "ablations": head["ablations"],
+            "acc_vmin": scores[0].get("vmin"),
+            "readings": readings,
         }
         path = d / "metrics.json"
         atomic_write_text(path, json_dumps(doc) + "\n")

@@ -32,7 +32,7 @@ logger = logging.getLogger(__name__)
 def _suites(cfg: PipelineConfig, task: str) -> list[str]:
     from vlafail_rl.envs import list_suites
 
-    return list(cfg.collect.suites) if cfg.collect.suites else list_suites(task)
+    return list(cfg.collect.suites) if cfg.collect.suites else list_suites(task, cfg.obs_mode)
 
 
 def _suite_seed(base: int, suite: str) -> int:
@@ -48,6 +48,14 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
     if cfg.demo_root is not None:
         path = Path(cfg.demo_root) / task
         _, doc = load_dataset(path)
+        have = doc.get("obs_mode", "state")
+        if have != cfg.obs_mode or (have == "rgb" and doc.get("image_size") != cfg.image_size):
+            size = f" at {doc.get('image_size')}x{doc.get('image_size')}" if have == "rgb" else ""
+            want = f" at {cfg.image_size}x{cfg.image_size}" if cfg.obs_mode == "rgb" else ""
+            raise ValueError(
+                f"{path} holds {have!r} demos{size}, but the run has obs_mode={cfg.obs_mode!r}"
+                f"{want}"
+            )
         if doc["num_episodes"] < cfg.demos.num:
             raise ValueError(
                 f"{path} holds {doc['num_episodes']} demos, fewer than demos={cfg.demos.num}"
@@ -57,15 +65,21 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
         here = {"path": str(path.resolve())}
         return {**cache.run("demos", inputs, lambda d: {**here, **inputs}), **here}
 
+    images = {"obs_mode": "rgb", "image_size": cfg.image_size} if cfg.obs_mode == "rgb" else {}
+
     def make(d: Path) -> dict[str, Any]:
         out = generate_demos(
             DemoConfig(
-                task=task, num=cfg.demos.num, out_dir=d / "dataset", workers=cfg.demos.workers
+                task=task,
+                num=cfg.demos.num,
+                out_dir=d / "dataset",
+                workers=cfg.demos.workers,
+                **images,
             )
         )
         return {"path": str(out), "dataset": file_digest(out / "dataset.json")}
 
-    return cache.run("demos", {"task": task, "num": cfg.demos.num}, make)
+    return cache.run("demos", {"task": task, "num": cfg.demos.num, **images}, make)
 
 
 def _train_stage(
@@ -77,7 +91,12 @@ def _train_stage(
     if cfg.ckpt_root is not None:
         ckpt = Path(cfg.ckpt_root) / task / "checkpoint"
         # any registered checkpoint format: its own loader says what identifies it
-        _, meta = load_chunked_policy(ckpt)
+        from vlafail_rl.policies import check_env_inputs
+
+        policy, meta = load_chunked_policy(ckpt)
+        check_env_inputs(
+            policy, cfg.obs_mode, cfg.image_size if cfg.obs_mode == "rgb" else None, ckpt
+        )
         inputs = {"external": str(ckpt), "fingerprint": meta["fingerprint"]}
         summary_path = ckpt.parent / "summary.json"
         summary = read_json(summary_path, "training summary") if summary_path.is_file() else {}
@@ -144,6 +163,10 @@ def _llmd_stage(
             policy, meta = load_chunked_policy(trained["checkpoint"])
             data, _ = load_dataset(demos["path"])
             obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
+            pixels = None
+            if "pixels" in policy.in_keys:  # an image policy: the demos' images too
+                pix = torch.as_tensor(data["pixels"])
+                pixels = pix.reshape(-1, *pix.shape[2:])
             if offset and policy.noise_seed is None:
                 raise ValueError(
                     f"seeds={cfg.seeds} repeats LLMD under other prior-noise seeds, which needs "
@@ -157,6 +180,7 @@ def _llmd_stage(
                 cfg.llmd.lam,
                 token_wise,
                 progress=True,
+                pixels=pixels,
                 noise_seed=seed,
             )
             path = stats.save(d / "llmd_stats.safetensors")
@@ -178,6 +202,42 @@ def _llmd_stage(
     return out
 
 
+def _vmin_stage(
+    cfg: PipelineConfig, demos: dict[str, Any], trained: dict[str, Any], cache: StageCache
+) -> dict[str, Any]:
+    """ACC's ``v_min`` of every setting that names the demonstration rule: computed once per
+    task from the training demonstrations only (cached, recorded with the rule's name)."""
+    from vlafail_rl.pipeline.config import VMIN_RULE
+
+    if VMIN_RULE not in (cfg.acc.v_min, *cfg.acc.ablation_v_min):
+        return {"rule": "fixed", "v_min": None}
+    inputs = {"demos": demos["key"], "train": trained["key"], "rule": "median-moving-span"}
+
+    def make(d: Path) -> dict[str, Any]:
+        from vlafail_rl.data.demos import load_dataset
+        from vlafail_rl.detectors import vmin_from_demos
+        from vlafail_rl.policies import load_chunked_policy
+
+        policy, _ = load_chunked_policy(trained["checkpoint"])
+        data, _ = load_dataset(demos["path"])
+        value = vmin_from_demos(
+            torch.as_tensor(data["ee_pos"]),
+            policy.chunk_length,
+            policy.executed,
+            lengths=torch.as_tensor(data["demo_length"]),
+        )
+        logger.info("ACC v_min from the demonstrations: %.4g m", value)
+        return {"rule": "demos: median span of the moving overlap windows", "v_min": value}
+
+    return cache.run("acc-vmin", inputs, make)
+
+
+def _resolve_vmin(value: float | str, vmin: dict[str, Any]) -> float:
+    from vlafail_rl.pipeline.config import VMIN_RULE
+
+    return float(vmin["v_min"]) if value == VMIN_RULE else float(value)
+
+
 def _collect_stage(
     cfg: PipelineConfig,
     task: str,
@@ -187,11 +247,13 @@ def _collect_stage(
     base_seed: int,
     trained: dict[str, Any],
     llmd: dict[str, Any],
+    vmin: dict[str, Any],
     cache: StageCache,
     thresholds: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
 
+    v_min = _resolve_vmin(cfg.acc.v_min, vmin)
     inputs = {
         "task": task,
         "suite": suite,
@@ -200,8 +262,9 @@ def _collect_stage(
         "train": trained["key"],
         "stats": llmd["seed0"]["key"],
         "thresholds": None if thresholds is None else thresholds["key"],
-        "v_min": cfg.acc.v_min,
+        "v_min": v_min,
         "ema": cfg.acc.ema,
+        "start": cfg.acc.start,
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -216,8 +279,11 @@ def _collect_stage(
                 workers=cfg.collect.workers,
                 seed=base_seed,
                 thresholds=None if thresholds is None else Path(thresholds["path"]),
-                v_min=cfg.acc.v_min,
+                v_min=v_min,
                 acc_ema=cfg.acc.ema,
+                acc_start=cfg.acc.start,
+                obs_mode=cfg.obs_mode,
+                image_size=cfg.image_size if cfg.obs_mode == "rgb" else None,
             )
         )
         return {"path": str(d), "suite": suite}
@@ -274,7 +340,54 @@ def _thresholds_stage(
     return cache.run("thresholds", inputs, make)
 
 
-def _acc_variants(cfg: PipelineConfig, chunk_ee_pos: torch.Tensor, executed: int) -> dict:
+def _scored_calibration_episodes(cfg: PipelineConfig, path: str | Path) -> list[Any]:
+    """The calibration episodes the scores stage replays: the first ``max(sizes)`` successes
+    under each protocol (fixed horizon: success at the horizon; end on success: a success at
+    any query), in collection order."""
+    from vlafail_rl.data.protocols import first_success
+    from vlafail_rl.data.rollouts import load_rollouts
+
+    n = max(cfg.calibration.sizes)
+    episodes = load_rollouts(path)
+    fixed = [e.index for e in episodes if e.success][:n]
+    anytime = [
+        e.index
+        for e in episodes
+        if "success" in e.steps and first_success(e.steps["success"]) is not None
+    ][:n]
+    keep = set(fixed) | set(anytime)
+    return [e for e in episodes if e.index in keep]
+
+
+def acc_grid(cfg: PipelineConfig, vmin: dict[str, Any]) -> list[dict[str, Any]]:
+    """The ACC ablation grid: every ``acc.ablation_v_min`` x ``acc.ablation_ema`` x start,
+    each with the name its scores are stored under."""
+    from vlafail_rl.pipeline.config import VMIN_RULE
+
+    grid = []
+    for v in cfg.acc.ablation_v_min:
+        label = "demos" if v == VMIN_RULE else f"{float(v):g}"
+        for a in cfg.acc.ablation_ema:
+            for start in ("zero", "debiased"):
+                grid.append(
+                    {
+                        "name": f"accgrid:v={label};ema={a:g};start={start}",
+                        "v_min_label": label,
+                        "v_min": _resolve_vmin(v, vmin),
+                        "ema": float(a),
+                        "start": start,
+                    }
+                )
+    return grid
+
+
+def _acc_variants(
+    cfg: PipelineConfig,
+    chunk_ee_pos: torch.Tensor,
+    executed: int,
+    v_min: float,
+    grid: list[dict[str, Any]],
+) -> dict:
     from vlafail_rl.detectors import acc_scores
 
     pos = chunk_ee_pos.double()
@@ -284,7 +397,11 @@ def _acc_variants(cfg: PipelineConfig, chunk_ee_pos: torch.Tensor, executed: int
     }
     for o in sorted(set(cfg.acc.overlaps)):
         if o < horizon - executed:
-            out[f"acc_O{o}"] = acc_scores(pos, executed, o, cfg.acc.v_min, cfg.acc.ema)
+            out[f"acc_O{o}"] = acc_scores(pos, executed, o, v_min, cfg.acc.ema, start=cfg.acc.start)
+    for g in grid:
+        out[g["name"]] = acc_scores(
+            pos, executed, v_min=g["v_min"], alpha=g["ema"], start=g["start"]
+        )
     return out
 
 
@@ -295,8 +412,10 @@ def _scores_stage(
     llmd: dict[str, Any],
     calib: dict[str, Any],
     tests: list[dict[str, Any]],
+    vmin: dict[str, Any],
     cache: StageCache,
 ) -> dict[str, Any]:
+    from vlafail_rl.data.protocols import first_success
     from vlafail_rl.data.replay import episode_batch, replay_scores
     from vlafail_rl.data.rollouts import load_rollouts
     from vlafail_rl.data.scores import save_scores
@@ -314,8 +433,11 @@ def _scores_stage(
         "samples": cfg.baselines.samples,
         "ace_alpha": cfg.baselines.ace_alpha,
         "overlaps": list(cfg.acc.overlaps),
-        "v_min": cfg.acc.v_min,
+        "v_min": _resolve_vmin(cfg.acc.v_min, vmin),
         "ema": cfg.acc.ema,
+        "start": cfg.acc.start,
+        "grid": acc_grid(cfg, vmin) if cfg.ablations and seed == 0 else [],
+        "protocols": "both",
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -326,14 +448,18 @@ def _scores_stage(
         global_stats = (
             LLMDStatistics.load(llmd["global"]["path"]) if inputs["global"] is not None else None
         )
-        calib_eps = _calibration_episodes(cfg, calib["path"])
+        calib_eps = _scored_calibration_episodes(cfg, calib["path"])
         splits = [("calibration", e) for e in calib_eps]
         for t in tests:
             splits += [("test", e) for e in load_rollouts(t["path"])]
         cell = None
         if "ace" in cfg.baselines.detectors:
             chunks = torch.cat(
-                [e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in calib_eps]
+                [
+                    e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1])
+                    for e in calib_eps
+                    if e.success
+                ]
             )
             cell = ace_cell_size(chunks, cfg.baselines.ace_alpha)
         per_episode: list[dict[str, torch.Tensor]] = []
@@ -350,7 +476,9 @@ def _scores_stage(
             if global_stats is not None:
                 with torch.no_grad():
                     s["llmd_global"] = global_stats.score(policy.llmd_features(batch))
-                s.update(_acc_variants(cfg, e.steps["chunk_ee_pos"], r))
+                s.update(
+                    _acc_variants(cfg, e.steps["chunk_ee_pos"], r, inputs["v_min"], inputs["grid"])
+                )
             if cfg.baselines.detectors:
                 rs = replay_scores(
                     policy,
@@ -369,10 +497,17 @@ def _scores_stage(
                     "index": e.index,
                     "seed": e.seed,
                     "success": bool(e.success),
+                    "length": int(e.steps["chunk"].shape[0]),
+                    "horizon_queries": int(e.meta["horizon_queries"]),
+                    "protocol": e.meta.get("protocol", "fixed-horizon"),
+                    # None: never succeeded; "unknown": collected without per-step success
+                    "first_success": (
+                        first_success(e.steps["success"]) if "success" in e.steps else "unknown"
+                    ),
                 }
             )
         path = save_scores(d / "scores.safetensors", per_episode, meta)
-        return {"path": str(path), "episodes": len(meta)}
+        return {"path": str(path), "episodes": len(meta), "grid": inputs["grid"], "vmin": vmin}
 
     return cache.run(f"scores-seed{seed}", inputs, make)
 
@@ -385,6 +520,7 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
     demos = _demos_stage(cfg, task, cache)
     trained = _train_stage(cfg, task, demos, cache)
     llmd = _llmd_stage(cfg, demos, trained, cache)
+    vmin = _vmin_stage(cfg, demos, trained, cache)
     calib = _collect_stage(
         cfg,
         task,
@@ -394,6 +530,7 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
         1000 * cfg.seed + 1,
         trained,
         llmd,
+        vmin,
         cache,
     )
     thresholds = _thresholds_stage(cfg, calib, cache)
@@ -409,16 +546,20 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
                 _suite_seed(cfg.seed, suite),
                 trained,
                 llmd,
+                vmin,
                 cache,
                 thresholds,
             )
         )
-    scores = [_scores_stage(cfg, s, trained, llmd, calib, tests, cache) for s in range(cfg.seeds)]
+    scores = [
+        _scores_stage(cfg, s, trained, llmd, calib, tests, vmin, cache) for s in range(cfg.seeds)
+    ]
     metrics = evaluate_stage(cfg, task, scores, cache)
     return {
         "task": task,
         "train": trained,
         "thresholds": thresholds,
+        "acc_vmin": vmin,
         "llmd": llmd,
         "tests": tests,
         "scores": scores,

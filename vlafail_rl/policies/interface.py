@@ -40,8 +40,10 @@ from tensordict import TensorDict, TensorDictBase
 __all__ = [
     "ChunkedPolicy",
     "MissingCapabilityError",
+    "check_env_inputs",
     "has_capability",
     "noise_from_seed",
+    "obs_mode_of",
     "policy_batch",
     "predict_with_features",
     "require",
@@ -181,6 +183,48 @@ def policy_batch(policy: ChunkedPolicy, source: TensorDictBase) -> TensorDict:
             )
         out[key] = value.reshape(n, *value.shape[len(lead) :])
     return TensorDict(out, batch_size=[n])
+
+
+def obs_mode_of(policy: ChunkedPolicy) -> str:
+    """``"rgb"`` for a policy that reads camera images (``"pixels"`` in ``in_keys``), else
+    ``"state"``."""
+    return "rgb" if "pixels" in policy.in_keys else "state"
+
+
+def check_env_inputs(
+    policy: ChunkedPolicy,
+    obs_mode: str | None = None,
+    image_size: int | None = None,
+    source: object = "the policy",
+) -> tuple[str, int]:
+    """The observation mode and image side (0 for state) ``policy`` needs, checked against
+    what the caller asks for (None: whatever the policy needs).
+
+    An image policy's side is its ``image_size`` attribute (the project's policies have one);
+    a policy without it takes camera images of any side.
+
+    Raises:
+        ValueError: naming both modes for an image policy on a state env or the reverse, and
+            both sizes for an image size the policy was not trained with.
+    """
+    need = obs_mode_of(policy)
+    if obs_mode is not None and obs_mode != need:
+        raise ValueError(
+            f"{source} is a {need!r} policy (it reads {list(policy.in_keys)}) but the env was "
+            f"asked for obs_mode={obs_mode!r}: use obs_mode={need!r} or a {obs_mode!r} policy"
+        )
+    size = int(getattr(policy, "image_size", 0) or 0) if need == "rgb" else 0
+    if image_size is not None and need == "state" and image_size:
+        raise ValueError(
+            f"{source} is a 'state' policy: it reads no images, but image_size={image_size} "
+            "was asked"
+        )
+    if image_size is not None and need == "rgb" and size and image_size != size:
+        raise ValueError(
+            f"{source} was trained on {size}x{size} images, not {image_size}x{image_size}: "
+            f"use image_size={size} (or train a policy at {image_size})"
+        )
+    return need, size if size else int(image_size or 0)
 
 
 def noise_from_seed(policy: ChunkedPolicy, seed: int) -> torch.Tensor:

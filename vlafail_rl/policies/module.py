@@ -119,6 +119,11 @@ class FlowChunkedPolicy:
     def noise_seed(self) -> int | None:
         return self.module.config.noise_seed
 
+    @property
+    def image_size(self) -> int:
+        """The side of the images the policy was trained on (0: a state policy)."""
+        return self.module.config.image_size
+
     # ------------------------------------------------------------------------ queries
     def _inputs(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         obs = batch.get(self.observation_key).float()

@@ -17,7 +17,15 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from vlafail_rl.report.figures import curves_figure, traces_figure
+from vlafail_rl.report.figures import curves_figure, suite_recall_figure, traces_figure
+from vlafail_rl.report.readings import (
+    acc_grid_tables,
+    per_suite_tables,
+    protocol_tables,
+    reading_docs,
+    time_warnings,
+    vmin_lines,
+)
 from vlafail_rl.report.tables import (
     Table,
     ablation_tables,
@@ -114,8 +122,38 @@ def build_report(
     docs = [json.loads(Path(r["metrics"]["path"]).read_text()) for r in runs]
     alpha = float(config["alpha"])
     sections: list[tuple[str, list[Table | str | tuple[str, Path]]]] = []
-    sections.append(("Aims checked on these results", ["\n".join(f"- {a}" for a in aims(docs))]))
-    sections.append(("Failure detection (Table 1 analogue)", [*main_tables(docs)]))
+    protocols = list(dict.fromkeys(p for d in docs for p in d.get("protocols", [])))
+    aim_items: list[Table | str | tuple[str, Path]] = []
+    for protocol in protocols or [None]:
+        pdocs = docs if protocol is None else reading_docs(docs, protocol)
+        head = "" if protocol is None else f"Under {protocol}:\n"
+        aim_items.append(head + "\n".join(f"- {a}" for a in aims(pdocs)))
+    sections.append(("Aims checked on these results", aim_items))
+    headline = docs[0].get("protocol", "fixed-horizon")
+    sections.append((f"Failure detection (Table 1 analogue, {headline})", [*main_tables(docs)]))
+    if protocols:
+        warnings = time_warnings(docs)
+        sections.append(
+            (
+                "Episode protocols and the Time control",
+                [*protocol_tables(docs), "\n".join(f"- {w}" for w in warnings)]
+                if warnings
+                else [*protocol_tables(docs), "The Time control stays below the best detector "
+                      "in every reading."],
+            )
+        )  # fmt: skip
+        suite_items: list[Table | str | tuple[str, Path]] = [*per_suite_tables(docs, alpha)]
+        if figures:
+            for doc in docs:
+                fig = suite_recall_figure(doc, fig_dir / f"{doc['task']}_suites.png")
+                if fig is not None:
+                    suite_items.append((f"{doc['task']}: recall per suite ({headline})", fig))
+        sections.append(("Which detector catches which failure", suite_items))
+        grid = acc_grid_tables(docs)
+        if grid:
+            sections.append(
+                ("ACC settings", ["\n".join(f"- {v}" for v in vmin_lines(docs)), *grid])
+            )
     sections.append(
         (f"Threshold-dependent metrics (alpha = {alpha:g})", [*threshold_tables(docs, alpha)])
     )

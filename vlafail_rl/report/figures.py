@@ -3,7 +3,8 @@
 - :func:`curves_figure`: PR curves and PDT-vs-precision curves of every detector on a task;
 - :func:`traces_figure`: LLMD and ACC score traces of a successful and a failed test episode
   with the calibrated thresholds and FAIL's first alarm (the paper's Fig. 2);
-- :func:`overhead_figure`: per-query cost ratios to raw sampling (the paper's Fig. 1b).
+- :func:`overhead_figure`: per-query cost ratios to raw sampling (the paper's Fig. 1b);
+- :func:`suite_recall_figure`: recall of each OOD suite's failures per detector.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from vlafail_rl.detectors.registry import fail_members
 from vlafail_rl.metrics.pdt import pdt_curve
 from vlafail_rl.metrics.pr import pr_curve
 
-__all__ = ["curves_figure", "overhead_figure", "traces_figure"]
+__all__ = ["curves_figure", "overhead_figure", "suite_recall_figure", "traces_figure"]
 
 
 def _title(name: str) -> str:
@@ -169,6 +170,41 @@ def overhead_figure(ratios: Mapping[str, Mapping[str, float]], path: Path) -> Pa
     ax.set_ylabel("per-query time / raw sampling")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def suite_recall_figure(doc: Mapping[str, Any], path: Path) -> Path | None:
+    """Grouped bars: per suite with failures, each detector's recall at the calibrated
+    thresholds under the headline protocol (``doc["protocol"]``); None without per-suite
+    results."""
+    from vlafail_rl.detectors import detector_names
+
+    reading = doc.get("readings", {}).get(doc.get("protocol", "fixed-horizon"), {})
+    suites = {
+        s: v for s, v in reading.get("per_suite", {}).items()
+        if next(iter(v.values()))["failures"]["mean"] > 0
+    }  # fmt: skip
+    if not suites:
+        return None
+    dets = [d for d in detector_names() if any(d in v for v in suites.values())]
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.1 * len(suites)), 3.6))
+    width = 0.8 / len(dets)
+    x = np.arange(len(suites))
+    for j, d in enumerate(dets):
+        vals = [float(v[d]["recall"]["mean"]) if d in v else np.nan for v in suites.values()]
+        ax.bar(x + (j - (len(dets) - 1) / 2) * width, vals, width, label=_title(d), color=_color(d))
+    ax.set_xticks(x, list(suites), rotation=30, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("recall of the suite's failures")
+    ax.set_title(
+        f"{doc['task']}: which detector catches which failure ({reading and doc['protocol']})"
+    )
+    ax.legend(fontsize=7, ncol=min(len(dets), 6), loc="upper left")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -126,8 +126,10 @@ def _detectors(docs: Sequence[Mapping[str, Any]]) -> list[str]:
 
 
 def main_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
-    """The Table 1 analogue: tasks x detectors, AUCPR (higher better) and AUCPDT (lower)."""
+    """The Table 1 analogue: tasks x detectors, AUCPR (higher better) and AUCPDT (lower),
+    with the Time control (elapsed fraction of the horizon) in a last, unranked column."""
     dets = _detectors(docs)
+    with_time = all(_time_row(doc) is not None for doc in docs)
     tables = []
     for metric, title, higher in (
         ("aucpr", "AUCPR (higher is better)", True),
@@ -146,12 +148,16 @@ def main_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
                 if rk.get(d) == 1:
                     bold.add((i, j))
                 means[d].append(vals[d])
+            if with_time:
+                row.append(fmt(_time_row(doc).get(metric)))
             rows.append(row)
         if len(docs) > 1:
             avg = {d: float(sum(v) / len(v)) if v else math.nan for d, v in means.items()}
             rk = ranks(avg, higher)
             rows.append(
-                ["Mean"] + [f"{avg[d]:.3f}{RANK_MARKS.get(rk.get(d, 0), '')}" for d in dets]
+                ["Mean"]
+                + [f"{avg[d]:.3f}{RANK_MARKS.get(rk.get(d, 0), '')}" for d in dets]
+                + (["-"] if with_time else [])
             )
             bold |= {(len(rows) - 1, j) for j, d in enumerate(dets, 1) if rk.get(d) == 1}
         seeds = sorted({int(doc["num_seeds"]) for doc in docs})
@@ -161,8 +167,20 @@ def main_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
             if max(seeds) > 1
             else "One seed (no CI); ¹²³ mark the best three per row, the best in bold."
         )
-        tables.append(Table(title, ["Task", *(_title(d) for d in dets)], rows, note, bold))
+        if with_time:
+            note += (
+                " Time (control) scores each query with the elapsed fraction of the horizon: "
+                "not a detector and not ranked, it shows what episode length alone gives."
+            )
+        header = ["Task", *(_title(d) for d in dets), *(["Time (control)"] if with_time else [])]
+        tables.append(Table(title, header, rows, note, bold))
     return tables
+
+
+def _time_row(doc: Mapping[str, Any]) -> Mapping[str, Any] | None:
+    """The Time control's metrics under the document's headline protocol, if computed."""
+    reading = doc.get("readings", {}).get(doc.get("protocol", "fixed-horizon"))
+    return None if reading is None else reading.get("time")
 
 
 def threshold_tables(docs: Sequence[Mapping[str, Any]], alpha: float) -> list[Table]:
