@@ -41,7 +41,9 @@ TINY = dict(
     train=TrainSettings(
         steps=1500, batch_size=64, eval_episodes=2, arch=PolicyArch(width=64, depth=2)
     ),
-    collect=CollectSettings(calibration_rollouts=10, test_episodes=4, suites=("id", "heavy")),
+    collect=CollectSettings(
+        calibration_rollouts=10, test_episodes=4, suites=("id", "heavy"), ablation_executed=(4,)
+    ),
     # a finite conformal threshold from 1 successful episode on (cp_alpha 0.05 would need 19,
     # which the pipeline refuses as too few)
     calibration=CalibrationSettings(cp_alpha=0.5, sizes=(2, 5)),
@@ -99,11 +101,27 @@ def test_every_stage_runs_and_the_report_holds_real_results(first):
         "scores-seed0",
         "scores-seed1",
         "evaluate",
+        "acc-vmin",
+        "rollouts-calibration-R4",
+        "rollouts-test-heavy-R4",
+        "ablation-R4",
     ):
         assert f"PushCube/{stage}" in names
     md = Path(result["report"]["markdown"]).read_text()
-    for heading in ("Table 1 analogue", "Threshold-dependent", "Ablations", "Test rollouts"):
-        assert heading in md
+    for heading in (
+        "Table 1 analogue",
+        "Threshold-dependent",
+        "Ablations",
+        "Test rollouts",
+        "Episode protocols",
+        "Which detector catches which failure",
+        "ACC settings",
+        "Actions executed per query (R)",
+        "Time (control)",
+    ):
+        assert heading in md, heading
+    r4 = load_rollouts(Path(result["runs"][0]["tests"][0]["path"]).parent / "rollouts-test-id-R4")
+    assert r4[0].steps["chunk"].shape[0] == 24 and json.loads(r4[0].meta["acc"])["executed"] == 4
     html = Path(result["report"]["html"]).read_text()
     assert html.count("data:image/png;base64,") == 2  # curves and traces, inlined
     figs = Path(result["report"]["markdown"]).parent / "figures"

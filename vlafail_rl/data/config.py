@@ -145,6 +145,9 @@ class CollectConfig:
     mode the policy cannot read is an error naming both."""
     image_size: int | None = None
     """With rgb: the image side the policy must have been trained on (None: the policy's)."""
+    executed: int | None = None
+    """R, actions executed per policy query (None: the policy's own). Another R runs the same
+    checkpoint with a longer or shorter overlap H - R; thresholds are then R's own."""
     backend: Literal["process", "ray"] = "process"
     """Where the workers run: process (local subprocesses) or ray (Ray actors, local or a
     cluster; needs 'pip install -e '.[distributed]'')."""
@@ -174,6 +177,12 @@ class CollectConfig:
             raise ValueError(f"obs_mode must be one of {OBS_MODES} or None, got {self.obs_mode!r}")
         if self.image_size is not None:
             _check_image_size(self.image_size)
+        if self.executed is not None and (
+            isinstance(self.executed, bool)
+            or not isinstance(self.executed, int)
+            or self.executed < 1
+        ):
+            raise ValueError(f"executed must be a positive int or None, got {self.executed!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
         if self.ray_address is not None and self.backend != "ray":

@@ -226,16 +226,15 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
         OutputBusyError: if another process writes ``cfg.out``.
     """
     from vlafail_rl.envs import get_suite, get_task
-    from vlafail_rl.policies import load_chunked_policy
+    from vlafail_rl.policies import check_env_inputs, load_chunked_policy
 
     out = check_output_dir(cfg.out, "--out")
     spec = get_task(cfg.task)
-    get_suite(cfg.task, cfg.suite)
-    from vlafail_rl.policies import check_env_inputs
 
     policy, meta = load_chunked_policy(cfg.ckpt)
     obs_mode, image_size = check_env_inputs(policy, cfg.obs_mode, cfg.image_size, cfg.ckpt)
     get_suite(cfg.task, cfg.suite, obs_mode)  # visual suites need an image policy
+    executed_for(cfg, policy)
     c = policy
     stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"])
     store_meta = collection_meta(cfg, spec.name, c, meta, stats)
@@ -255,6 +254,24 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     return out
 
 
+def executed_for(cfg: CollectConfig, policy: Any) -> int:
+    """R, the actions executed per query: ``cfg.executed``, or the policy's own.
+
+    Raises:
+        ValueError: unless ``1 <= R < H`` and R divides the task's episode length.
+    """
+    from vlafail_rl.envs import get_task
+
+    r = policy.executed if cfg.executed is None else cfg.executed
+    h, t = policy.chunk_length, get_task(cfg.task).episode_length
+    if not 1 <= r < h or t % r:
+        raise ValueError(
+            f"executed={r}: need 1 <= R < H = {h} (the overlap is H - R) and R dividing the "
+            f"episode length {t} of {cfg.task}"
+        )
+    return r
+
+
 def collection_meta(
     cfg: CollectConfig, task: str, policy: Any, ckpt_meta: dict[str, Any], stats: Any
 ) -> dict[str, str]:
@@ -268,20 +285,21 @@ def collection_meta(
         "checkpoint": str(cfg.ckpt),
         "fingerprint": ckpt_meta["fingerprint"],
         "noise": cfg.noise,
-        "horizon_queries": str(get_task(task).episode_length // policy.executed),
+        "horizon_queries": str(get_task(task).episode_length // executed_for(cfg, policy)),
         "protocol": cfg.protocol,
         "base_seed": str(cfg.seed),
         "llmd_stats": stats.digest(),
-        "acc": json.dumps(acc_settings(cfg, policy.chunk_length), sort_keys=True),
+        "acc": json.dumps(acc_settings(cfg, policy), sort_keys=True),
         "thresholds": "none",
         "vlafail_rl": vlafail_rl.__version__,
     }
 
 
-def acc_settings(cfg: CollectConfig, chunk_length: int) -> dict[str, Any]:
+def acc_settings(cfg: CollectConfig, policy: Any) -> dict[str, Any]:
     """The ACC settings scores (and so thresholds) depend on."""
     return {
-        "chunk_length": chunk_length,
+        "chunk_length": policy.chunk_length,
+        "executed": executed_for(cfg, policy),
         "v_min": cfg.v_min,
         "ema": cfg.acc_ema,
         "start": cfg.acc_start,
@@ -320,7 +338,7 @@ def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> 
     binding = {
         "checkpoint": fingerprint,
         "llmd_stats": stats.digest(),
-        "acc": acc_settings(cfg, c.chunk_length),
+        "acc": acc_settings(cfg, c),
     }
     from vlafail_rl.detectors import fail_members
 
@@ -360,7 +378,7 @@ def _collect(
         "task": get_task(store_meta["task"]),
         "suite": get_suite(store_meta["task"], cfg.suite),
         "H": c.chunk_length,
-        "R": c.executed,
+        "R": executed_for(cfg, c),
         "stats": stats,
         "fingerprint": fingerprint,
         "thresholds": thresholds,

@@ -137,8 +137,17 @@ class CollectSettings:
     """Test suites (empty: id and every OOD suite of the task)."""
     workers: int = 1
     """Collector worker processes."""
+    ablation_executed: tuple[int, ...] = ()
+    """Other R (actions executed per query) to run the same checkpoint with, each with its
+    own calibration and test rollouts (e.g. 4: twice the queries, a longer overlap)."""
 
     def __post_init__(self) -> None:
+        if any(
+            isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in self.ablation_executed
+        ):
+            raise ValueError(
+                f"collect.ablation_executed must be positive ints, got {self.ablation_executed!r}"
+            )
         _positive(
             "collect",
             calibration_rollouts=self.calibration_rollouts,
@@ -306,8 +315,8 @@ PRESETS: dict[str, PipelineConfig] = {
         ),
         calibration=CalibrationSettings(sizes=(20,)),
     ),
-    # The paper-style run: defaults everywhere.
-    "default": PipelineConfig(),
+    # The paper-style run: defaults everywhere, plus the R = 4 ablation.
+    "default": PipelineConfig(collect=CollectSettings(ablation_executed=(4,))),
     # The full benchmark of docs/results.md: all six tasks, three seeds. Sized for about an
     # hour of a 2-core machine: 60 calibration rollouts (settings n = 20 and 50 rather than
     # the paper's 20 and 100: the baselines' 32-sample replay dominates the cost) and 12 test
@@ -323,7 +332,9 @@ PRESETS: dict[str, PipelineConfig] = {
         ),
         run_dir=Path("runs/pipeline/full"),
         seeds=3,
-        collect=CollectSettings(calibration_rollouts=60, test_episodes=12, workers=2),
+        collect=CollectSettings(
+            calibration_rollouts=60, test_episodes=12, workers=2, ablation_executed=(4,)
+        ),
         calibration=CalibrationSettings(sizes=(20, 50)),
     ),
 }

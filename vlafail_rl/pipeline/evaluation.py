@@ -36,7 +36,13 @@ from vlafail_rl.pipeline.readings import (
     time_scores,
 )
 
-__all__ = ["aggregate_seeds", "evaluate_scores", "evaluate_stage", "evaluate_view"]
+__all__ = [
+    "aggregate_seeds",
+    "evaluate_executed",
+    "evaluate_scores",
+    "evaluate_stage",
+    "evaluate_view",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -248,3 +254,72 @@ def evaluate_stage(
         return {"path": str(path)}
 
     return cache.run("evaluate", inputs, make)
+
+
+def episode_scores(episodes: Sequence[Any], split: str) -> tuple[dict, list[dict[str, Any]]]:
+    """The live detectors' stored scores of rollouts and the metadata the protocol readings
+    need (as the scores stage stores them)."""
+    from vlafail_rl.data.protocols import first_success
+
+    live = [d.name for d in detectors("live")]
+    scores: dict[str, list[np.ndarray]] = {d: [] for d in live}
+    meta = []
+    for e in episodes:
+        for d in live:
+            scores[d].append(e.steps[d].reshape(-1).double().numpy())
+        meta.append(
+            {
+                "split": split,
+                "suite": e.meta.get("suite"),
+                "index": e.index,
+                "success": bool(e.success),
+                "length": int(e.steps["chunk"].shape[0]),
+                "horizon_queries": int(e.meta["horizon_queries"]),
+                "first_success": first_success(e.steps["success"]),
+            }
+        )
+    return scores, meta
+
+
+def evaluate_executed(
+    cfg: PipelineConfig,
+    task: str,
+    executed: int,
+    calib: dict[str, Any],
+    tests: Sequence[dict[str, Any]],
+    cache: StageCache,
+) -> dict[str, Any]:
+    """Cached: the live detectors' metrics (LLMD, ACC, FAIL, the Time control, recall per
+    suite) on rollouts executing ``executed`` actions per query, under every protocol."""
+    from vlafail_rl.data.rollouts import load_rollouts
+
+    inputs = {
+        "calibration": calib["key"],
+        "tests": [t["key"] for t in tests],
+        "alpha": cfg.calibration.cp_alpha,
+        "calibration_sizes": list(cfg.calibration.sizes),
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        cal, cal_meta = episode_scores(load_rollouts(calib["path"]), "calibration")
+        test_eps = [e for t in tests for e in load_rollouts(t["path"])]
+        test, test_meta = episode_scores(test_eps, "test")
+        doc: dict[str, Any] = {"task": task, "executed": executed, "readings": {}}
+        for protocol in available_protocols([*cal_meta, *test_meta]):
+            view = protocol_view(cal, cal_meta, test, test_meta, protocol)
+            if view.failed.all() or not view.failed.any() or not len(view.calibration["llmd"]):
+                doc["readings"][protocol] = None  # one class only, or nothing to calibrate on
+                continue
+            res = evaluate_view(view, cfg.calibration.cp_alpha, cfg.calibration.sizes)
+            doc["readings"][protocol] = {
+                "summary": res["rows"],
+                "time": res["time"],
+                "num_failed": int(view.failed.sum()),
+                "num_test": int(view.failed.size),
+                "num_calibration": res["num_calibration"],
+            }
+        path = d / "metrics.json"
+        atomic_write_text(path, json_dumps(doc) + "\n")
+        return {"path": str(path)}
+
+    return cache.run(f"ablation-R{executed}", inputs, make)

@@ -250,6 +250,7 @@ def _collect_stage(
     vmin: dict[str, Any],
     cache: StageCache,
     thresholds: dict[str, Any] | None = None,
+    executed: int | None = None,
 ) -> dict[str, Any]:
     from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
 
@@ -265,6 +266,7 @@ def _collect_stage(
         "v_min": v_min,
         "ema": cfg.acc.ema,
         "start": cfg.acc.start,
+        **({} if executed is None else {"executed": executed}),
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -284,6 +286,7 @@ def _collect_stage(
                 acc_start=cfg.acc.start,
                 obs_mode=cfg.obs_mode,
                 image_size=cfg.image_size if cfg.obs_mode == "rgb" else None,
+                executed=executed,
             )
         )
         return {"path": str(d), "suite": suite}
@@ -555,6 +558,7 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
         _scores_stage(cfg, s, trained, llmd, calib, tests, vmin, cache) for s in range(cfg.seeds)
     ]
     metrics = evaluate_stage(cfg, task, scores, cache)
+    executed = _executed_ablation(cfg, task, trained, llmd, vmin, cache)
     return {
         "task": task,
         "train": trained,
@@ -564,5 +568,46 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
         "tests": tests,
         "scores": scores,
         "metrics": metrics,
+        "executed_ablation": executed,
         "events": list(cache.events),
     }
+
+
+def _executed_ablation(
+    cfg: PipelineConfig,
+    task: str,
+    trained: dict[str, Any],
+    llmd: dict[str, Any],
+    vmin: dict[str, Any],
+    cache: StageCache,
+) -> dict[str, Any]:
+    """For each R in ``collect.ablation_executed``: the same checkpoint executing R actions
+    per query (a longer or shorter overlap H - R), its own calibration and test rollouts
+    (same seeds as the main ones) and the live detectors' metrics under both protocols
+    (cached ``ablation-R<r>``)."""
+    from vlafail_rl.pipeline.evaluation import evaluate_executed
+
+    out: dict[str, Any] = {}
+    for r in cfg.collect.ablation_executed:
+        calib = _collect_stage(
+            cfg, task, f"rollouts-calibration-R{r}", "id", cfg.collect.calibration_rollouts,
+            1000 * cfg.seed + 1, trained, llmd, vmin, cache, executed=r,
+        )  # fmt: skip
+        tests = [
+            _collect_stage(
+                cfg,
+                task,
+                f"rollouts-test-{suite}-R{r}",
+                suite,
+                cfg.collect.test_episodes,
+                _suite_seed(cfg.seed, suite),
+                trained,
+                llmd,
+                vmin,
+                cache,
+                executed=r,
+            )
+            for suite in _suites(cfg, task)
+        ]
+        out[str(r)] = evaluate_executed(cfg, task, r, calib, tests, cache)
+    return out

@@ -20,6 +20,7 @@ from typing import Any
 from vlafail_rl.report.figures import curves_figure, suite_recall_figure, traces_figure
 from vlafail_rl.report.readings import (
     acc_grid_tables,
+    executed_tables,
     per_suite_tables,
     protocol_tables,
     reading_docs,
@@ -149,7 +150,7 @@ def build_report(
                 if fig is not None:
                     suite_items.append((f"{doc['task']}: recall per suite ({headline})", fig))
         sections.append(("Which detector catches which failure", suite_items))
-        grid = acc_grid_tables(docs)
+        grid = [*acc_grid_tables(docs), *executed_tables(docs, runs)]
         if grid:
             sections.append(
                 ("ACC settings", ["\n".join(f"- {v}" for v in vmin_lines(docs)), *grid])

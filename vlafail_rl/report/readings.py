@@ -12,6 +12,7 @@ from vlafail_rl.report.tables import Table, _num, _order, _title, fmt
 
 __all__ = [
     "acc_grid_tables",
+    "executed_tables",
     "per_suite_tables",
     "protocol_tables",
     "reading_docs",
@@ -226,3 +227,58 @@ def vmin_lines(docs: Sequence[Mapping[str, Any]]) -> list[str]:
                 f"{1000 * float(v['v_min']):.2f} mm ({v['rule']})."
             )
     return lines
+
+
+def executed_tables(
+    docs: Sequence[Mapping[str, Any]], runs: Sequence[Mapping[str, Any]]
+) -> list[Table]:
+    """The same checkpoint executing other R per query (``collect.ablation_executed``) next
+    to its own R: LLMD, ACC, FAIL and the Time control, AUCPR / AUCPDT, per protocol."""
+    import json
+    from pathlib import Path
+
+    rows = []
+    for doc, run in zip(docs, runs, strict=True):
+        variants = {
+            r: json.loads(Path(v["path"]).read_text())
+            for r, v in (run.get("executed_ablation") or {}).items()
+        }
+        if not variants:
+            continue
+        own = {p: doc["readings"][p] for p in doc.get("protocols", [])}
+        for protocol in own:
+            entries = [("policy's R (main run)", own[protocol])]
+            entries += [(f"R = {r}", v["readings"].get(protocol)) for r, v in variants.items()]
+            for label, reading in entries:
+                if reading is None:
+                    rows.append([doc["task"], protocol, label, "one class only", "", "", ""])
+                    continue
+                s = reading["summary"]
+
+                def cell(stats: Mapping[str, Any] | None) -> str:
+                    if not stats:
+                        return "-"
+                    return f"{fmt(stats.get('aucpr'))} / {fmt(stats.get('aucpdt'))}"
+
+                rows.append(
+                    [
+                        doc["task"],
+                        protocol,
+                        label,
+                        *(cell(s.get(d)) for d in ("llmd", "acc", "fail")),
+                        cell(reading.get("time")),
+                    ]
+                )
+    if not rows:
+        return []
+    return [
+        Table(
+            "Actions executed per query (R), same checkpoint: AUCPR / AUCPDT",
+            ["Task", "Protocol", "R", "LLMD", "ACC", "FAIL", "Time (control)"],
+            rows,
+            "Each R has its own calibration and test rollouts (same seeds) and its own "
+            "thresholds; a smaller R queries the policy more often, with a longer overlap "
+            "H - R for ACC. The main run's cells with several seeds are means over seeds; "
+            "the other R use seed 0's a0* only.",
+        )
+    ]
