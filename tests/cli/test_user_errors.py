@@ -188,3 +188,28 @@ def test_episode_files_renamed_with_nan_or_stray_are_named(ckpt, tmp_path, capsy
     save_file(steps, str(f), {**meta, "success": "maybe"})
     with pytest.raises(ValueError, match=r"ep_000001\.safetensors has missing or malformed"):
         load_rollouts(out)
+
+
+@pytest.mark.parametrize(
+    ("args", "valid"),
+    [
+        (("pipeline", "quick", "--protocol", "until-done"), ("fixed-horizon", "end-on-success")),
+        (("pipeline", "quick", "--acc.start", "one"), ("zero", "debiased")),
+        (("pipeline", "quick", "--obs-mode", "depth"), ("state", "rgb")),
+        (("collect", "--ckpt", "c", "--stats", "s", "--protocol", "x"), ("end-on-success",)),
+        (("collect", "--ckpt", "c", "--stats", "s", "--acc-start", "x"), ("debiased",)),
+    ],
+)
+def test_unknown_protocol_ema_start_or_obs_mode_names_the_valid_values(capsys, args, valid):
+    code, err = run_cli(capsys, *args)
+    assert code == 2 and "Traceback" not in err
+    for v in valid:
+        assert v in err, (v, err)
+
+
+def test_a_vmin_rule_that_finds_no_motion_says_so():
+    from vlafail_rl.detectors import vmin_from_demos
+
+    still = torch.zeros(2, 40, 3)
+    with pytest.raises(ValueError, match="found no motion in the demonstrations"):
+        vmin_from_demos(still, 16, 8)
