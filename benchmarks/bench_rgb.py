@@ -13,10 +13,10 @@ interleaved call by call; best of repeats), PickCube, CPU Vulkan renderer:
    than the project's ``resize_pixels`` (area) of the 128 image, which the demos are
    recorded with: the mean absolute difference over every query's image is printed. It is
    only a valid speed-up where demos are recorded the same way.
-3. a prototype of rendering once per query instead of at each of the R control steps (the
-   wrapper keeps only the last step's image): R - 1 physics steps on the ManiSkill env
-   (``_step_action``, ``get_info``, ``get_reward``, no ``get_obs``) and one full
-   ``step``, on the rgb 128 env; its images and states are checked against the wrapper's.
+3. rendering once per query (the wrapper's default: the R - 1 inner control steps skip
+   ManiSkill's observation, only the query's last step renders) against rendering after
+   every control step (``observe_every_step=True``, what ``env.step`` does); images and
+   end-effector positions are checked to be identical.
 4. ``resize_pixels`` 128 -> 64 of one image.
 5. one query of ``PolicyActor(noise="fixed")`` (chunk and LLMD features, K = 10 Euler
    steps) of a default ``ChunkedFlowPolicy`` (width 128, depth 3) with a 64 x 64 image
@@ -31,35 +31,35 @@ Run: ``.venv/bin/python -m benchmarks.bench_rgb`` (about 1.5 minutes on the load
 20 s of it env start-up).
 
 Measured on 2 CPU cores shared with other engineers' jobs, torch 2.13.0+cpu,
-ManiSkill 3.0.1, SAPIEN 3.0.3. Load (1-minute ``uptime``) 5.2 before and after the recorded
-run, 4.0 rising to 5.3 during an earlier one: more than two runnable jobs per core, so absolute
-times are upper bounds; the ratios agreed between the two runs (earlier run in brackets).
-Command: ``.venv/bin/python -m benchmarks.bench_rgb``. Per query (R = 8, H = 16), PickCube:
+ManiSkill 3.0.1, SAPIEN 3.0.3. Command: ``.venv/bin/python -m benchmarks.bench_rgb``.
+
+Run of 2026-12-14 23:27 UTC, load (1-minute ``uptime``) 5.0 to 5.3 (a training job shared the
+cores, so every absolute time is an upper bound, the state step three times its idle value;
+read the ratios). Per query (R = 8, H = 16), PickCube, the wrapper rendering once per query:
 
 =============================================  ===========  =====================
 part                                           ms / query   share of an rgb query
 =============================================  ===========  =====================
-env step, rgb 128 (render + physics)           732 (643)    95.3% (94.8%)
-resize 128 -> 64 (``resize_pixels``)           0.31 (0.31)  0.04%
-policy query, image policy 64 (+ features)     35.2 (34.3)  4.6% (5.1%)
-detectors (LLMD score 0.19 + ACC step 0.12)    0.31 (0.29)  0.04%
-total                                          768 (678)    100% (1.3 queries/s)
+env step, rgb 128 (render + physics)           338          87.6%
+resize 128 -> 64 (``resize_pixels``)           0.32         0.1%
+policy query, image policy 64 (+ features)     47           12.2%
+detectors (LLMD score 0.19 + ACC step 0.12)    0.31         0.1%
+total                                          386          100% (2.6 queries/s)
 =============================================  ===========  =====================
 
-- env step, state (no rendering): 62 ms (46); rgb / state step 11.8x (13.9x); rendering
-  is 670 ms (596) of the rgb query, 8 renders of which the wrapper keeps the last.
-- env step, rgb rendered at 64 instead of 128: 697 ms (612), 0.95x (0.95x) of 128: the
-  CPU renderer's cost barely depends on the pixel count. Render-at-64 vs
+- rendering once per query vs after every control step: 338 vs 1403 ms, **0.24x**, with
+  identical images and end-effector positions (an earlier run of the prototype of this, at
+  load 4-5, gave 0.21x-0.22x: 152 vs 732 ms).
+- env step, rgb rendered at 64 instead of 128: 0.98x (earlier run 0.95x): the CPU
+  renderer's cost barely depends on the pixel count. Render-at-64 vs
   ``resize_pixels(render-at-128)``, 36 images (3 seeds x 12 queries): mean absolute
   difference 9.25 of 255, 72.8% of values differ, 18.7% by more than 16, max 144 (same
   view and fov; the differences are the aliased table texture and edges).
-- rgb 128 rendered once per query (prototype): 152 ms (142), 0.21x (0.22x) of the
-  wrapper's step, with images and end-effector positions identical to the wrapper's.
-- state policy query: 29.3 ms (28.8); image / state policy 1.20x (1.19x). The policy parts
-  alone, in a separate process without envs (load 4.0), took half as long: image policy 17.5 ms,
-  state policy 15.2 ms (1.15x), so the policy's share is 2.5-5%.
-- resets (once per 12-query episode): state 20 ms, rgb 184 ms (131).
-- control steps/s: rgb 128 10.9 (12.4), state 129 (173).
+- rgb / state step 1.8x (rendering once: about 150 ms of the query); image / state policy
+  query 1.07x (earlier run, less load: 1.20x; the policy alone in a process without envs
+  at load 4.0: 17.5 ms vs 15.2 ms).
+- resets (once per 12-query episode): state 55 ms, rgb 352 ms.
+- control steps/s: rgb 128 23.7 (10.9 when every step rendered, earlier run), state 43.
 """
 
 from __future__ import annotations
@@ -93,6 +93,9 @@ def make_envs() -> dict[str, ManiSkillEnv]:
     envs = {
         "state": ManiSkillEnv(TASK, chunk=chunk, obs_mode="state", seed=0),
         "rgb 128": ManiSkillEnv(TASK, chunk=chunk, obs_mode="rgb", render_backend="cpu", seed=0),
+        "rgb 128, every step": ManiSkillEnv(
+            TASK, chunk=chunk, obs_mode="rgb", render_backend="cpu", seed=0, observe_every_step=True
+        ),
         f"rgb {SIZE}": ManiSkillEnv(
             TASK,
             chunk=chunk,
@@ -106,20 +109,6 @@ def make_envs() -> dict[str, ManiSkillEnv]:
     if side != SIZE:
         raise RuntimeError(f"sensor_configs did not reach the camera: {side} x {side} pixels")
     return envs
-
-
-def render_once_query(env: ManiSkillEnv, chunk: torch.Tensor) -> TensorDict:
-    """The prototype: a query that renders only after the last of its R control steps."""
-    raw = env._env  # the ManiSkill env the wrapper holds
-    for i in range(R - 1):
-        action = raw._step_action(chunk[i].reshape(1, -1))
-        raw._elapsed_steps += 1
-        info = raw.get_info()
-        raw.get_reward(obs=None, action=action, info=info)  # PickCube's reward reads no obs
-    obs = raw.step(chunk[R - 1].reshape(1, -1))[0]
-    return TensorDict(
-        {"pixels": obs["sensor_data"]["base_camera"]["rgb"][0], "ee_pos": raw.agent.tcp.pose.p[0]}
-    )
 
 
 def time_envs(
@@ -136,10 +125,6 @@ def time_envs(
         name: (env, lambda td, env=env: env.step(td.set("action", zero))["next"])
         for name, env in envs.items()
     }
-    runs["rgb 128, render once"] = (
-        envs["rgb 128"],
-        lambda td: render_once_query(envs["rgb 128"], zero),
-    )
     for env, step in runs.values():  # warm-up: first renders and allocations
         step(env.reset_with_seed(10**6))
     for r in range(ROUNDS):
@@ -217,10 +202,10 @@ def main() -> None:
     big = torch.stack([f["pixels"] for f in frames["rgb 128"]])
     small = torch.stack([f["pixels"] for f in frames[f"rgb {SIZE}"]])
     diff = (small.int() - resize_pixels(big, SIZE).int()).abs()
-    once = frames["rgb 128, render once"]
+    every = frames["rgb 128, every step"]
     same = all(
         torch.equal(a["pixels"], b["pixels"]) and torch.equal(a["ee_pos"], b["ee_pos"])
-        for a, b in zip(frames["rgb 128"], once, strict=True)
+        for a, b in zip(frames["rgb 128"], every, strict=True)
     )
 
     small_parts = time_small_parts(obs_rgb, obs_state, big[0])
@@ -241,7 +226,7 @@ def main() -> None:
     others = {
         "env step, state (no rendering)": step["state"],
         f"env step, rgb rendered at {SIZE}": step[f"rgb {SIZE}"],
-        "env step, rgb 128 rendered once per query": step["rgb 128, render once"],
+        "env step, rgb 128 rendered every control step": step["rgb 128, every step"],
         "policy query, state policy (+ features)": small_parts["policy state"],
         "detectors: LLMD score": small_parts["llmd score"],
         "detectors: ACC step": small_parts["acc step"],
@@ -256,8 +241,8 @@ def main() -> None:
         "rendering per query (rgb 128 - state)": f"{(step['rgb 128'] - step['state']) * 1e3:.0f}ms",
         f"rgb {SIZE} / rgb 128 step": f"{step[f'rgb {SIZE}'] / step['rgb 128']:.2f}x",
         "render once / every step (rgb 128)": (
-            f"{step['rgb 128, render once'] / step['rgb 128']:.2f}x "
-            f"(images and ee positions identical to the wrapper's: {same})"
+            f"{step['rgb 128'] / step['rgb 128, every step']:.2f}x "
+            f"(images and ee positions identical: {same})"
         ),
         "image / state policy query": (
             f"{small_parts['policy rgb'] / small_parts['policy state']:.2f}x"

@@ -171,6 +171,23 @@ def test_rgb_observations():
     env.close()
 
 
+def test_rgb_chunk_renders_only_the_observed_step_and_equals_rendering_every_step():
+    """A query's inner control steps skip the camera render (their images are never read):
+    the same trajectory, images, rewards and success as rendering after every step."""
+    outs = []
+    for every in (False, True):
+        env = ManiSkillEnv(
+            "PickCube", chunk=CHUNK, obs_mode="rgb", render_backend="cpu", seed=0,
+            observe_every_step=every,
+        )  # fmt: skip
+        outs.append(env.rollout(3, replay(torch.stack([scripted_chunk(k) for k in range(3)]))))
+        env.close()
+    fast, full = outs
+    for key in full.keys(True, True):
+        assert torch.equal(fast[key], full[key]), key
+    assert int(full["next", "pixels"].float().std()) > 0  # a rendered scene
+
+
 # ------------------------------------------------------------- stale contacts at reset
 # PickCube's state observation: qpos (9), qvel (9), is_grasped (1), tcp pose (7), goal (3),
 # cube pose (7), tcp->cube (3), cube->goal (3).

@@ -112,6 +112,12 @@ class ManiSkillEnv(EnvBase):
             continue with the derived seeds.
         end_on_success: end an episode at its first success (``terminated=True``) instead of
             running every episode to the horizon (see the module docstring).
+        observe_every_step: with chunks and ``obs_mode="rgb"``, render the cameras after every
+            control step, as ``env.step`` does. By default only the last of a query's R steps
+            is observed (the others' images are never read): the same trajectory, images
+            and rewards, about 4.7x faster per query on the CPU renderer
+            (``benchmarks/bench_rgb.py``). A task whose dense reward reads the observation
+            needs True.
 
     Example:
         >>> env = ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0)
@@ -147,6 +153,7 @@ class ManiSkillEnv(EnvBase):
         task_kwargs: dict[str, Any] | None = None,
         seed_schedule: list[int] | None = None,
         end_on_success: bool = False,
+        observe_every_step: bool = False,
         horizon: int | None = None,
     ) -> None:
         if horizon is not None:
@@ -183,6 +190,7 @@ class ManiSkillEnv(EnvBase):
         if not isinstance(end_on_success, bool):
             raise ValueError(f"end_on_success must be True or False, got {end_on_success!r}")
         self.end_on_success = end_on_success
+        self.observe_every_step = bool(observe_every_step)
         self.obs_mode = obs_mode
         self.sim_backend = sim_backend
         self.num_envs = num_envs
@@ -427,11 +435,24 @@ class ManiSkillEnv(EnvBase):
             action = delayed
         return action
 
-    def _sim_step(self, action: torch.Tensor) -> tuple[Any, torch.Tensor, torch.Tensor]:
+    def _sim_step(
+        self, action: torch.Tensor, observe: bool = True
+    ) -> tuple[Any, torch.Tensor, torch.Tensor]:
+        """One control step. ``observe=False`` (a chunk's inner steps, whose observation is
+        never read) skips ManiSkill's observation, i.e. the camera render with rgb: the same
+        physics, info and reward calls as ``env.step``, in its order; returns ``raw=None``."""
         self._scheduled_unused = None
         action = self._apply_actuation(action.to(self._env.device).reshape(self.num_envs, -1))
-        raw, reward, _terminated, _truncated, info = self._env.step(action)
         self._elapsed += 1
+        if observe:
+            raw, reward, _terminated, _truncated, info = self._env.step(action)
+        else:
+            base = self._env
+            action = base._step_action(action)
+            base._elapsed_steps += 1
+            info = base.get_info()
+            reward = base.get_reward(obs=None, action=action, info=info)
+            raw = None
         return raw, torch.as_tensor(reward).reshape(self.num_envs), info["success"]
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -450,8 +471,11 @@ class ManiSkillEnv(EnvBase):
             chunk, query_pos, self.control_mode, self._delta_scale.to(chunk.device)
         )
         total = torch.zeros(self.num_envs)
+        last = self.chunk.executed - 1
         for i in range(self.chunk.executed):
-            raw, reward, success = self._sim_step(chunk[:, i])
+            # only the query's last observation is read: with rgb, render only that one
+            observe = i == last or self.obs_mode != "rgb" or self.observe_every_step
+            raw, reward, success = self._sim_step(chunk[:, i], observe=observe)
             total += reward.cpu().float()
         return self._pack(
             self._convert_obs(raw),
