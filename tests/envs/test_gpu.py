@@ -69,3 +69,25 @@ def test_end_on_success_in_batched_envs_terminates_exactly_the_succeeding_envs()
     seeds = td["episode_seed"][..., 0]
     assert bool((seeds[:, 1:][kept] == seeds[:, :-1][kept]).all())
     env.close()
+
+
+def test_batched_rgb_envs_render_once_per_query_and_feed_an_image_policy():
+    """GPU simulation with batched rendering: an image policy's chunks on num_envs envs; the
+    once-per-query render gives the images and states of rendering every control step."""
+    from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, PolicyActor
+
+    outs = []
+    for every in (False, True):
+        env = make(4, obs_mode="rgb", render_backend="gpu", observe_every_step=every)
+        obs_dim = env.observation_spec["observation"].shape[-1]
+        torch.manual_seed(0)
+        cfg = FlowPolicyConfig(obs_dim=obs_dim, action_dim=4, width=32, depth=1, heads=2,
+                               image_size=64)  # fmt: skip
+        policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, obs_dim), torch.rand(9, 4)))
+        actor = PolicyActor(policy.eval().to(env.device), noise="fixed")
+        outs.append(env.rollout(3, actor, break_when_any_done=False).cpu())
+        env.close()
+    fast, full = outs
+    assert fast["next", "pixels"].shape[:2] == (4, 3) and fast["llmd_features"].shape[0] == 4
+    for key in ("observation", "pixels", "ee_pos"):
+        torch.testing.assert_close(fast["next", key], full["next", key], rtol=0, atol=0)
