@@ -199,12 +199,14 @@ def _write_episode(out: Path, index: int, traj: Any, meta: dict[str, str]) -> No
     for key, name in step_keys().items():
         if key in traj.keys(True):
             tensors[name] = traj.get(key).detach().cpu().float().contiguous()
-    size = int(meta.get("image_size", "0"))
-    if size and "pixels" in traj.keys():
+    if meta.get("obs_mode") == "rgb" and "pixels" in traj.keys():
         from vlafail_rl.policies import resize_pixels
 
-        # what the policy saw at each query, once, at its own resolution (uint8)
-        tensors["pixels"] = resize_pixels(traj.get("pixels").detach().cpu(), size).contiguous()
+        # what the policy saw at each query, once, at its own resolution (uint8; the
+        # camera's for a policy that declares no image_size)
+        pixels = traj.get("pixels").detach().cpu()
+        size = int(meta.get("image_size", "0"))
+        tensors["pixels"] = (resize_pixels(pixels, size) if size else pixels).contiguous()
     success = bool(traj.get(("next", "success"))[-1].reshape(-1)[0])
     seed = int(traj.get("episode_seed")[0].reshape(-1)[0])
     path = out / "episodes" / f"ep_{index:06d}.safetensors"
