@@ -120,14 +120,21 @@ def time_warnings(docs: Sequence[Mapping[str, Any]]) -> list[str]:
                     pick = max if higher else min
                     best = pick(vals, key=lambda d: vals[d][0])
                     mean, hw = vals[best]
-                    hw = 0.0 if math.isnan(hw) else hw
+                    no_ci = math.isnan(hw)
+                    hw = 0.0 if no_ci else hw
                     t = _num(time[metric]["mean"])
                     close = t >= mean - hw if higher else t <= mean + hw
                     if close:
+                        how = (
+                            f"matches or beats the best detector ({_title(best)}, {mean:.3f}; "
+                            "one seed, no CI)"
+                            if no_ci
+                            else f"is within the 95% CI of the best detector ({_title(best)}, "
+                            f"{mean:.3f} ± {hw:.3f})"
+                        )
                         lines.append(
                             f"Warning ({doc['task']}, {protocol}, {reading}): the Time control's "
-                            f"{metric.upper()} {t:.3f} is within the CI of the best detector "
-                            f"({_title(best)}, {mean:.3f} ± {hw:.3f}): under this reading "
+                            f"{metric.upper()} {t:.3f} {how}: under this reading "
                             f"{metric.upper()} rewards knowing the episode length, not detecting "
                             "failures."
                         )
@@ -179,9 +186,19 @@ def acc_grid_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
             grid = doc["readings"][protocol].get("acc_grid", {})
             if not grid:
                 continue
+
+            def order(name: str) -> tuple[float, float, str]:
+                f = _grid_fields(name)
+                return (
+                    math.inf if f["v"] == "demos" else float(f["v"]),
+                    float(f["ema"]),
+                    f["start"],
+                )
+
             rows = []
-            for name, res in grid.items():
-                fields = dict(kv.split("=") for kv in name.removeprefix("accgrid:").split(";"))
+            for name in sorted(grid, key=order):
+                res = grid[name]
+                fields = _grid_fields(name)
                 rows.append(
                     [
                         fields["v"],
@@ -213,6 +230,11 @@ def acc_grid_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
                 )
             )
     return tables
+
+
+def _grid_fields(name: str) -> dict[str, str]:
+    """``accgrid:v=<v_min>;ema=<a>;start=<s>`` -> its fields."""
+    return dict(kv.split("=", 1) for kv in name.removeprefix("accgrid:").split(";"))
 
 
 def vmin_lines(docs: Sequence[Mapping[str, Any]]) -> list[str]:
