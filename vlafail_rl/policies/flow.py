@@ -31,10 +31,27 @@ from torch import nn
 
 from vlafail_rl.policies.normalizer import Normalizer
 
-__all__ = ["ChunkedFlowPolicy", "FlowPolicyConfig", "NoiseMode"]
+__all__ = ["REPLAY_BLOCK", "ChunkedFlowPolicy", "FlowPolicyConfig", "NoiseMode"]
 
 NoiseMode = Literal["random", "fixed", "parallel"]
 _NOISE_MODES = ("random", "fixed", "parallel")
+
+REPLAY_BLOCK = 64
+"""Policy samples per forward pass in :meth:`ChunkedFlowPolicy.sample_chunks` and
+:meth:`ChunkedFlowPolicy.flow_loss` (the replayed baselines, 32 samples per query).
+
+One pass over a whole episode (12 queries x 32 samples x 18 tokens) spills the activations
+out of the cores' caches; passes of two queries' samples keep them there, 1.15-1.4x faster
+at 1 and 2 threads (``benchmarks/bench_replay.py``). The block changes no value, bit for bit
+(``tests/data/test_replay_speed.py``): the samples of a pass do not interact, the observation
+encoder and the flow-time MLP (one row per sample, where the BLAS may round a matmul of a few
+rows differently) still run over all rows at once, and the per-block layers multiply at least
+16 rows per sample."""
+
+
+def _check_block(block: int | None) -> None:
+    if block is not None and (isinstance(block, bool) or not isinstance(block, int) or block < 1):
+        raise ValueError(f"block must be a positive int or None, got {block!r}")
 
 
 @dataclass
@@ -206,9 +223,17 @@ class ChunkedFlowPolicy(nn.Module):
 
     def _features(self, ctx: torch.Tensor, a_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Last-layer features ``[B, H, F]`` of normalised noisy actions at flow times ``t``."""
-        c = self.config
-        time = self.time_mlp(_time_embedding(t, c.width)).unsqueeze(1)
-        act = self.action_in(a_t) + time
+        return self._features_at(ctx, a_t, self._time(t))
+
+    def _time(self, t: torch.Tensor) -> torch.Tensor:
+        """The flow-time conditioning ``[B, F]`` of flow times ``t`` ``[B]``."""
+        return self.time_mlp(_time_embedding(t, self.config.width))
+
+    def _features_at(
+        self, ctx: torch.Tensor, a_t: torch.Tensor, time: torch.Tensor
+    ) -> torch.Tensor:
+        """:meth:`_features` with the flow-time conditioning ``time`` ``[B, F]`` given."""
+        act = self.action_in(a_t) + time.unsqueeze(1)
         x = torch.cat([ctx, act], dim=1) + self.pos_emb
         x = self.transformer(x)
         return self.final_norm(x[:, ctx.shape[1] :])
@@ -253,6 +278,7 @@ class ChunkedFlowPolicy(nn.Module):
         t: torch.Tensor,
         noise: torch.Tensor,
         pixels: torch.Tensor | None = None,
+        block: int | None = REPLAY_BLOCK,
     ) -> torch.Tensor:
         """Per-sample flow-matching loss against a given chunk (the Diff baseline).
 
@@ -260,22 +286,44 @@ class ChunkedFlowPolicy(nn.Module):
             obs: ``[B, O]`` raw observations.
             pseudo_label: ``[B, H, D]`` raw chunks (e.g. the policy's own prediction).
             t: ``[B, n]`` flow times; noise: ``[B, n, H, D]`` prior noises (normalised units).
+            pixels: ``[B, S, S, 3]`` images, for a policy with an image encoder.
+            block: velocity evaluations per forward pass (whole observations: at least one
+                observation's ``n``); None: all ``B * n`` in one pass. The same values, bit
+                for bit, for any block (see :data:`REPLAY_BLOCK`).
 
         Returns:
             ``[B]`` mean squared velocity error over the n samples.
         """
         from vlafail_rl.detectors.baselines import diff_scores
 
+        _check_block(block)
         b, n = t.shape
-        ctx = self._context(obs, pixels).repeat_interleave(n, dim=0)
+        ctx = self._context(obs, pixels)  # once per observation, shared by its n samples
         a1 = self.normalizer.normalize_action(pseudo_label)
+        per = b if block is None else max(1, block // max(n, 1))  # observations per pass
+        if per >= b or pseudo_label.shape[0] != b or tuple(noise.shape[:2]) != (b, n):
+            # one pass (where diff_scores names any shape mismatch)
+            rep = ctx.repeat_interleave(n, dim=0)
 
-        def velocity_fn(a_t: torch.Tensor, tt: torch.Tensor) -> torch.Tensor:
-            return self.velocity(ctx, a_t.reshape(b * n, *a_t.shape[2:]), tt.reshape(-1)).reshape(
-                a_t.shape
-            )
+            def velocity_fn(a_t: torch.Tensor, tt: torch.Tensor) -> torch.Tensor:
+                flat = a_t.reshape(b * n, *a_t.shape[2:])
+                return self.velocity(rep, flat, tt.reshape(-1)).reshape(a_t.shape)
 
-        return diff_scores(velocity_fn, a1, t, noise)
+            return diff_scores(velocity_fn, a1, t, noise)
+        # the time conditioning of all b * n evaluations at once, as the one pass computes it
+        time = self._time(t.reshape(-1))
+
+        def loss(i: int, j: int) -> torch.Tensor:
+            part = ctx[i:j].repeat_interleave(n, dim=0)
+            cond = time[i * n : j * n]
+
+            def velocity_fn(a_t: torch.Tensor, tt: torch.Tensor) -> torch.Tensor:
+                flat = a_t.reshape((j - i) * n, *a_t.shape[2:])
+                return self.action_out(self._features_at(part, flat, cond)).reshape(a_t.shape)
+
+            return diff_scores(velocity_fn, a1[i:j], t[i:j], noise[i:j])
+
+        return torch.cat([loss(i, min(i + per, b)) for i in range(0, b, per)])
 
     @torch.no_grad()
     def predict_action_chunk(
@@ -392,10 +440,38 @@ class ChunkedFlowPolicy(nn.Module):
         n: int,
         pixels: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        block: int | None = REPLAY_BLOCK,
     ) -> torch.Tensor:
-        """``n`` random samples per observation, ``[B, n, H, D]`` (for ACE and STAC)."""
+        """``n`` random samples per observation, ``[B, n, H, D]`` (for ACE and STAC).
+
+        The ``B * n`` prior noises are drawn from ``generator`` in one call, as one
+        :meth:`predict_action_chunk` over the repeated observations would draw them, and each
+        Euler step's network pass runs ``block`` samples at a time (None: all in one). The
+        chunks are those of that one :meth:`predict_action_chunk`, bit for bit, for any block
+        (see :data:`REPLAY_BLOCK`).
+        """
+        _check_block(block)
+        self._check_obs(obs)
+        c = self.config
         b = obs.shape[0]
+        rows = b * n
         rep = obs.repeat_interleave(n, dim=0)
         pix = None if pixels is None else pixels.repeat_interleave(n, dim=0)
-        chunks = self.predict_action_chunk(rep, noise="random", pixels=pix, generator=generator)
+        if block is None or rows <= block:
+            chunks = self.predict_action_chunk(rep, noise="random", pixels=pix, generator=generator)
+            return chunks.reshape(b, n, *chunks.shape[1:])
+        # predict_action_chunk(rep, "random")'s Euler loop, each step's network pass in blocks
+        # of rows; the encoder and the time conditioning over all rows, as one pass has them
+        ctx = self._context(rep, pix)
+        a = torch.randn(rows, c.chunk_length, c.action_dim, generator=generator, device=obs.device)
+        dt = 1.0 / c.flow_steps
+        for k in range(c.flow_steps):
+            time = self._time(torch.full((rows,), k * dt, device=obs.device))
+            nxt = torch.empty_like(a)
+            for i in range(0, rows, block):
+                j = min(i + block, rows)
+                v = self.action_out(self._features_at(ctx[i:j], a[i:j], time[i:j]))
+                nxt[i:j] = a[i:j] + dt * v
+            a = nxt
+        chunks = self.normalizer.unnormalize_action(a)
         return chunks.reshape(b, n, *chunks.shape[1:])
