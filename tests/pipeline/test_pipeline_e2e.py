@@ -123,9 +123,9 @@ def test_every_stage_runs_and_the_report_holds_real_results(first):
     r4 = load_rollouts(Path(result["runs"][0]["tests"][0]["path"]).parent / "rollouts-test-id-R4")
     assert r4[0].steps["chunk"].shape[0] == 24 and json.loads(r4[0].meta["acc"])["executed"] == 4
     html = Path(result["report"]["html"]).read_text()
-    assert html.count("data:image/png;base64,") == 2  # curves and traces, inlined
+    assert html.count("data:image/png;base64,") == 3  # curves, traces, suites, inlined
     figs = Path(result["report"]["markdown"]).parent / "figures"
-    for name in ("PushCube_curves.png", "PushCube_traces.png"):
+    for name in ("PushCube_curves.png", "PushCube_traces.png", "PushCube_suites.png"):
         assert (figs / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     doc = json.loads(Path(result["runs"][0]["metrics"]["path"]).read_text())
     assert doc["num_test"] == 8 and len(doc["seeds"]) == 2
@@ -214,25 +214,30 @@ def test_end_on_success_collection_is_the_fixed_horizon_one_cut_after_its_first_
 
     cfg, result = first
     run = result["runs"][0]
-    fixed = load_rollouts(cfg.run_dir / "PushCube" / "rollouts-calibration")
-    acc = json.loads(fixed[0].meta["acc"])
-    collect_rollouts(
-        CollectConfig(
-            ckpt=Path(run["train"]["checkpoint"]),
-            stats=Path(run["llmd"]["seed0"]["path"]),
-            task="PushCube",
-            episodes=len(fixed),
-            out=tmp_path / "eos",
-            workers=2,
-            seed=int(fixed[0].meta["base_seed"]),
-            v_min=acc["v_min"],
-            acc_ema=acc["ema"],
-            acc_start=acc["start"],
-            protocol="end-on-success",
-        ),
-        progress=False,
-    )
-    ends = load_rollouts(tmp_path / "eos")
+    calib = load_rollouts(cfg.run_dir / "PushCube" / "rollouts-calibration")
+    acc = json.loads(calib[0].meta["acc"])
+    collected = {}
+    for protocol in ("fixed-horizon", "end-on-success"):
+        # both on the same 2 workers (each episode in the same worker, after episodes whose
+        # lengths differ between the protocols)
+        collect_rollouts(
+            CollectConfig(
+                ckpt=Path(run["train"]["checkpoint"]),
+                stats=Path(run["llmd"]["seed0"]["path"]),
+                task="PushCube",
+                episodes=len(calib),
+                out=tmp_path / protocol,
+                workers=2,
+                seed=int(calib[0].meta["base_seed"]),
+                v_min=acc["v_min"],
+                acc_ema=acc["ema"],
+                acc_start=acc["start"],
+                protocol=protocol,
+            ),
+            progress=False,
+        )
+        collected[protocol] = load_rollouts(tmp_path / protocol)
+    fixed, ends = collected["fixed-horizon"], collected["end-on-success"]
     firsts = [first_success(e.steps["success"]) for e in fixed]
     assert any(k is not None for k in firsts), "the tiny policy never succeeded"
     assert any(k is None for k in firsts), "the tiny policy always succeeded"

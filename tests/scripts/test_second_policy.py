@@ -86,7 +86,7 @@ def test_the_mlp_flow_policy_goes_through_every_stage_to_the_report(tmp_path):
     table = md[md.index("AUCPR") :]
     header = next(line for line in table.splitlines() if line.startswith("| Task"))
     assert [c.strip() for c in header.strip("|").split("|")][1:] == [
-        "ACE", "Diff", "STAC", "ACC", "LLMD", "FAIL",
+        "ACE", "Diff", "STAC", "ACC", "LLMD", "FAIL", "Time (control)",
     ]  # fmt: skip
     assert next(line for line in table.splitlines() if line.startswith("| PushCube"))
     assert f"| PushCube | {summary['id_success']:.0%} | 6 (" in md  # train-eval ID success

@@ -182,7 +182,9 @@ def _reading(view: ProtocolView, seeds: list[dict[str, Any]]) -> dict[str, Any]:
         "prefix": aggregate_seeds([s["prefix"] for s in seeds]),
         "prefix_length": seeds[0]["prefix_length"],
         "per_suite": _aggregate_nested([s["per_suite"] for s in seeds]),
-        "acc_grid": _aggregate_nested([s["acc_grid"] for s in seeds])
+        # the grid is scored on seed 0's rollouts only (ACC has no seed; its FAIL uses LLMD
+        # under seed 0's a0*)
+        "acc_grid": _aggregate_nested([s["acc_grid"] for s in seeds if s["acc_grid"]])
         if seeds[0]["acc_grid"]
         else {},
         "seeds": seeds,
@@ -247,6 +249,7 @@ def evaluate_stage(
             "by_size": head["by_size"],
             "ablations": head["ablations"],
             "acc_vmin": scores[0].get("vmin"),
+            "seeds": head["seeds"],
             "readings": readings,
         }
         path = d / "metrics.json"
@@ -311,9 +314,9 @@ def evaluate_executed(
                 doc["readings"][protocol] = None  # one class only, or nothing to calibrate on
                 continue
             res = evaluate_view(view, cfg.calibration.cp_alpha, cfg.calibration.sizes)
-            doc["readings"][protocol] = {
-                "summary": res["rows"],
-                "time": res["time"],
+            doc["readings"][protocol] = {  # one seed: mean and an undefined half-width
+                "summary": aggregate_seeds([res["rows"]]),
+                "time": aggregate_seeds([{"time": res["time"]}])["time"],
                 "num_failed": int(view.failed.sum()),
                 "num_test": int(view.failed.size),
                 "num_calibration": res["num_calibration"],
