@@ -14,6 +14,7 @@ identical across seeds.
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -524,41 +525,15 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
     trained = _train_stage(cfg, task, demos, cache)
     llmd = _llmd_stage(cfg, demos, trained, cache)
     vmin = _vmin_stage(cfg, demos, trained, cache)
-    calib = _collect_stage(
-        cfg,
-        task,
-        "rollouts-calibration",
-        "id",
-        cfg.collect.calibration_rollouts,
-        1000 * cfg.seed + 1,
-        trained,
-        llmd,
-        vmin,
-        cache,
-    )
+    rollouts = _Rollouts(cfg, task, trained, llmd, vmin, cache)
+    calib = rollouts.calibration()
     thresholds = _thresholds_stage(cfg, calib, cache)
-    tests = []
-    for suite in _suites(cfg, task):
-        tests.append(
-            _collect_stage(
-                cfg,
-                task,
-                f"rollouts-test-{suite}",
-                suite,
-                cfg.collect.test_episodes,
-                _suite_seed(cfg.seed, suite),
-                trained,
-                llmd,
-                vmin,
-                cache,
-                thresholds,
-            )
-        )
+    tests = rollouts.tests(thresholds)
     scores = [
         _scores_stage(cfg, s, trained, llmd, calib, tests, vmin, cache) for s in range(cfg.seeds)
     ]
     metrics = evaluate_stage(cfg, task, scores, cache)
-    executed = _executed_ablation(cfg, task, trained, llmd, vmin, cache)
+    executed = _executed_ablation(cfg, task, rollouts, cache)
     return {
         "task": task,
         "train": trained,
@@ -573,13 +548,52 @@ def run_task(cfg: PipelineConfig, task: str) -> dict[str, Any]:
     }
 
 
+@dataclass
+class _Rollouts:
+    """A task's collection stages: the ID calibration rollouts and the test rollouts of every
+    suite (their seeds fixed by the run's seed), at the policy's R or another one (stage names
+    suffixed ``-R<r>``)."""
+
+    cfg: PipelineConfig
+    task: str
+    trained: dict[str, Any]
+    llmd: dict[str, Any]
+    vmin: dict[str, Any]
+    cache: StageCache
+
+    def _stage(self, name: str, suite: str, episodes: int, seed: int, **kw: Any) -> dict:
+        r = kw.get("executed")
+        return _collect_stage(
+            self.cfg, self.task, name if r is None else f"{name}-R{r}", suite, episodes, seed,
+            self.trained, self.llmd, self.vmin, self.cache, **kw,
+        )  # fmt: skip
+
+    def calibration(self, executed: int | None = None) -> dict[str, Any]:
+        c = self.cfg
+        return self._stage(
+            "rollouts-calibration", "id", c.collect.calibration_rollouts, 1000 * c.seed + 1,
+            executed=executed,
+        )  # fmt: skip
+
+    def tests(
+        self, thresholds: dict[str, Any] | None = None, executed: int | None = None
+    ) -> list[dict[str, Any]]:
+        c = self.cfg
+        return [
+            self._stage(
+                f"rollouts-test-{suite}",
+                suite,
+                c.collect.test_episodes,
+                _suite_seed(c.seed, suite),
+                thresholds=thresholds,
+                executed=executed,
+            )
+            for suite in _suites(c, self.task)
+        ]
+
+
 def _executed_ablation(
-    cfg: PipelineConfig,
-    task: str,
-    trained: dict[str, Any],
-    llmd: dict[str, Any],
-    vmin: dict[str, Any],
-    cache: StageCache,
+    cfg: PipelineConfig, task: str, rollouts: _Rollouts, cache: StageCache
 ) -> dict[str, Any]:
     """For each R in ``collect.ablation_executed``: the same checkpoint executing R actions
     per query (a longer or shorter overlap H - R), its own calibration and test rollouts
@@ -589,25 +603,7 @@ def _executed_ablation(
 
     out: dict[str, Any] = {}
     for r in cfg.collect.ablation_executed:
-        calib = _collect_stage(
-            cfg, task, f"rollouts-calibration-R{r}", "id", cfg.collect.calibration_rollouts,
-            1000 * cfg.seed + 1, trained, llmd, vmin, cache, executed=r,
-        )  # fmt: skip
-        tests = [
-            _collect_stage(
-                cfg,
-                task,
-                f"rollouts-test-{suite}-R{r}",
-                suite,
-                cfg.collect.test_episodes,
-                _suite_seed(cfg.seed, suite),
-                trained,
-                llmd,
-                vmin,
-                cache,
-                executed=r,
-            )
-            for suite in _suites(cfg, task)
-        ]
+        calib = rollouts.calibration(executed=r)
+        tests = rollouts.tests(executed=r)
         out[str(r)] = evaluate_executed(cfg, task, r, calib, tests, cache)
     return out
