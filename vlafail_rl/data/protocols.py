@@ -30,7 +30,6 @@ from vlafail_rl.data.config import PROTOCOLS, check_protocol
 __all__ = [
     "PROTOCOLS",
     "check_protocol",
-    "cut_scores",
     "end_on_success_view",
     "first_success",
 ]
@@ -67,7 +66,3 @@ def end_on_success_view(episode: Any) -> Any:
     meta = {**episode.meta, "protocol": "end-on-success"}
     return replace(episode, success=True, steps=steps, meta=meta)
 
-
-def cut_scores(scores: list[np.ndarray], lengths: list[int]) -> list[np.ndarray]:
-    """Each episode's scores cut to its length under another protocol."""
-    return [np.asarray(s)[:n] for s, n in zip(scores, lengths, strict=True)]
