@@ -65,4 +65,3 @@ def end_on_success_view(episode: Any) -> Any:
     steps = {name: t[: k + 1] for name, t in episode.steps.items()}
     meta = {**episode.meta, "protocol": "end-on-success"}
     return replace(episode, success=True, steps=steps, meta=meta)
-
