@@ -407,7 +407,16 @@ def _collect(
             makers[0], actor, frames_per_batch=queries, total_frames=total, **quiet
         )
     else:
+        import multiprocessing as mp
+
         from torchrl.weight_update import SharedMemWeightSyncScheme
+
+        if mp.get_start_method(allow_none=True) == "fork":
+            # TorchRL follows the process-wide start method. Forked workers of a process
+            # that has rendered (an RGB trainer's evaluation) hang at start-up in the
+            # renderer, so start them fresh, as TorchRL does by default.
+            logger.info("collection workers: multiprocessing start method fork -> spawn")
+            mp.set_start_method("spawn", force=True)
 
         # The policy never changes during collection; atomic=True (TorchRL's coming default)
         # gives each worker its own copy of the weights and silences the FutureWarning.
