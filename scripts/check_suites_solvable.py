@@ -20,12 +20,13 @@ from vlafail_rl.envs import SUITES, TASKS, list_suites
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     physical = [s for s in SUITES if SUITES[s].family in ("id", "layout", "object", "scene")]
     print("| task | " + " | ".join(physical) + " |")
     print("|---|" + "---|" * len(physical))
-    for task in TASKS:
+    for task in args.tasks:
         cells = []
         for suite in physical:
             if suite not in list_suites(task):

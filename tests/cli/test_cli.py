@@ -130,6 +130,7 @@ def test_suites_lists_every_task_and_rejects_unknown_ones(capsys):
         "PullCube",
         "LiftPegUpright",
         "PegInsertionSide",
+        "PlaceSphere",
     ):
         assert task in out
     assert "latency" in out and "distractors" in out

@@ -206,6 +206,14 @@ def test_unknown_ema_start_names_the_valid_ones():
         acc_scores(torch.zeros(2, 8, 3), 4, start="one")
 
 
+def test_the_config_layer_offers_exactly_the_detector_ema_starts():
+    # data.config stays torch-free, so it spells the names itself: they must stay the same
+    from vlafail_rl.data.config import ACC_STARTS
+    from vlafail_rl.detectors.acc import EMA_STARTS
+
+    assert ACC_STARTS == EMA_STARTS
+
+
 def _brute_vmin(demos, h, r, quantile, motion):
     """The rule of docs/method.md, window by window in plain Python."""
     o = h - r

@@ -154,6 +154,7 @@ def test_every_task_builds_and_lists_its_suites():
         "PullCube",
         "LiftPegUpright",
         "PegInsertionSide",
+        "PlaceSphere",
     ):
         suites = list_suites(task)
         assert suites[0] == "id" and "layout" in suites and "latency" in suites

@@ -32,6 +32,25 @@ def test_layout_moves_objects_outside_the_training_region():
     assert ood_norm.mean() > id_norm.mean() + 0.05
 
 
+def test_place_sphere_layout_moves_the_ball_sideways_and_clear_of_the_bin():
+    def ball_and_bin(suite):
+        env = ManiSkillEnv("PlaceSphere", suite, seed=0)
+        out = []
+        for _ in SEEDS:
+            env.reset()
+            out.append((env._env.obj.pose.p[0, :2].numpy(), env._env.bin.pose.p[0, :2].numpy()))
+        env.close()
+        return np.array(out)
+
+    ident, ood = ball_and_bin("id"), ball_and_bin("layout")
+    for xy in (ident, ood):  # x stays in the training strip, left of the bin's
+        assert (xy[:, 0, 0] >= -0.1 - 1e-6).all() and (xy[:, 0, 0] <= -0.05 + 1e-6).all()
+        assert (xy[:, 1, 0] >= 0.0).all()
+    assert np.abs(ident[:, 0, 1]).max() <= 0.1 + 1e-6
+    ood_y = np.abs(ood[:, 0, 1])
+    assert ood_y.min() >= 0.1 - 1e-6 and ood_y.max() <= 0.16 + 1e-6
+
+
 def cube_physics(suite: str) -> tuple[float, float, float]:
     env = ManiSkillEnv("PickCube", suite, seed=0)
     env.reset()

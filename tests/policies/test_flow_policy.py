@@ -101,6 +101,7 @@ def test_checkpoint_errors(tmp_path):
         ({"time_sampling": "logit"}, "time_sampling"),
         ({"flow_steps": 0}, "flow_steps"),
         ({"obs_dim": 0}, "obs_dim"),
+        ({"image_size": 64, "image_pool": "max"}, r"image_pool must be one of .*'max'"),
     ],
 )
 def test_config_validation(kwargs, match):
@@ -134,3 +135,73 @@ def test_with_noise_seed_changes_only_a0_star():
     torch.testing.assert_close(q.last_layer_features(obs), r.last_layer_features(obs))
     assert not torch.allclose(q.last_layer_features(obs), p.last_layer_features(obs))
     assert p.with_noise_seed(c.noise_seed).fixed_noise.equal(p.fixed_noise)
+
+
+def test_spatial_softmax_is_the_softmax_weighted_mean_pixel_position():
+    from vlafail_rl.policies.flow import _SpatialSoftmax
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(2, 3, 4, 5, generator=gen)
+    pool = _SpatialSoftmax()
+    with torch.no_grad():
+        pool.temperature.fill_(0.7)
+        out = pool(x)
+    # brute force: every pixel's weight exp(x / T) / sum, times its coordinate in [-1, 1]
+    for b in range(2):
+        for c in range(3):
+            w = [[float(torch.exp(x[b, c, i, j] / 0.7)) for j in range(5)] for i in range(4)]
+            total = sum(map(sum, w))
+            ex = sum(w[i][j] * (-1 + 2 * j / 4) for i in range(4) for j in range(5)) / total
+            ey = sum(w[i][j] * (-1 + 2 * i / 3) for i in range(4) for j in range(5)) / total
+            assert out[b, c].item() == pytest.approx(ex, abs=1e-5)
+            assert out[b, 3 + c].item() == pytest.approx(ey, abs=1e-5)
+    # closed form: a single sharp peak sits at its own pixel's coordinates
+    peak = torch.full((1, 1, 4, 5), -1e4)
+    peak[0, 0, 3, 1] = 0.0
+    torch.testing.assert_close(pool(peak).detach(), torch.tensor([[-0.5, 1.0]]))
+
+
+def image_tiny(**kw) -> ChunkedFlowPolicy:
+    return tiny(image_size=16, **kw)
+
+
+def test_image_checkpoints_written_before_image_pool_load_with_mean_pooling(tmp_path):
+    import json
+
+    p = image_tiny(image_pool="mean")
+    save_policy(p, tmp_path / "old")
+    doc = json.loads((tmp_path / "old" / "config.json").read_text())
+    del doc["config"]["image_pool"]  # as written before the field existed
+    (tmp_path / "old" / "config.json").write_text(json.dumps(doc))
+    loaded, _ = load_policy(tmp_path / "old")
+    assert loaded.config.image_pool == "mean"
+    obs, pix = torch.randn(2, 6), torch.randint(0, 256, (2, 16, 16, 3), dtype=torch.uint8)
+    assert torch.equal(
+        loaded.predict_action_chunk(obs, noise="fixed", pixels=pix),
+        p.predict_action_chunk(obs, noise="fixed", pixels=pix),
+    )
+    # new image checkpoints default to spatial softmax and load as it
+    save_policy(image_tiny(), tmp_path / "new")
+    assert load_policy(tmp_path / "new")[0].config.image_pool == "spatial-softmax"
+
+
+def test_object_head_loss_is_the_squared_error_of_the_position_in_decimetres():
+    p = image_tiny(object_head=True)
+    gen = torch.Generator().manual_seed(2)
+    obs, pos = torch.randn(5, 6, generator=gen), torch.rand(5, 3, generator=gen) * 0.2
+    pix = torch.randint(0, 256, (5, 16, 16, 3), dtype=torch.uint8, generator=gen)
+    batch = {"obs": obs, "action": torch.rand(5, 16, 4, generator=gen), "pixels": pix}
+    _, logs = p(batch)
+    assert "object_loss" not in logs  # no positions in the batch: the flow loss alone
+    total, logs = p({**batch, "object_pos": pos})
+    token = p.image_encoder(pix)[:, 0]  # the image token
+    predicted = token @ p.object_head.weight.T + p.object_head.bias
+    want = sum(float((predicted[i, d] - 10 * pos[i, d]) ** 2) for i in range(5) for d in range(3))
+    assert logs["object_loss"] == pytest.approx(want / 15, rel=1e-5)
+    assert float(total) == pytest.approx(logs["loss"] + logs["object_loss"], rel=1e-5)
+    # acting and the detectors never use the head: the same chunks and features without it
+    plain = image_tiny()
+    plain.load_state_dict({k: v for k, v in p.state_dict().items() if "object_head" not in k})
+    assert torch.equal(plain.last_layer_features(obs, pix), p.last_layer_features(obs, pix))
+    with pytest.raises(ValueError, match="object_head needs an image encoder"):
+        FlowPolicyConfig(obs_dim=6, action_dim=4, object_head=True)

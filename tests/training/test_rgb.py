@@ -110,6 +110,12 @@ def test_rgb_dataset_holds_the_envs_images(rgb_demos, rgb_env):
     td = rgb_env.reset_with_seed(int(data["seed"][0]))
     torch.testing.assert_close(td["observation"], data["obs"][0, 0])
     assert torch.equal(resize_pixels(td["pixels"], IMAGE), data["pixels"][0, 0])
+    # the cube's position at every step (the image encoder's training target): at reset it
+    # is the env's cube; a motion-planned demo lifts the cube to the goal
+    assert doc["object_pos"] is True and data["object_pos"].shape == (1, horizon, 3)
+    torch.testing.assert_close(data["object_pos"][0, 0], rgb_env._env.cube.pose.p[0])
+    goal = data["obs"][0, -1, -3:]  # PickCube's rgb state vector ends with the goal position
+    assert float((data["object_pos"][0, -1] - goal).norm()) < 0.025  # the success radius
     # the same-config check covers the observation mode
     with pytest.raises(ValueError, match="obs_mode='rgb', not 'state'"):
         generate_demos(DemoConfig(task="PickCube", num=1, out_dir=rgb_demos), progress=False)
@@ -120,16 +126,18 @@ def test_tiny_rgb_policy_trains_and_evaluates_in_rgb(rgb_trained):
     summary, cfg = rgb_trained
     policy, meta = load_policy(summary["checkpoint"])
     assert policy.config.image_size == IMAGE and policy.image_encoder is not None
+    assert policy.config.image_pool == "spatial-softmax" and policy.object_head is not None
     assert meta["obs_mode"] == "rgb" and summary["eval_episodes"] == 1
+    assert _logged_losses(cfg.out, "object_loss")[-1] < _logged_losses(cfg.out, "object_loss")[0]
     losses = _logged_losses(cfg.out)
     assert len(losses) == cfg.steps and all(torch.isfinite(torch.tensor(losses)))
     first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
     assert last < 0.7 * first, (first, last)
 
 
-def _logged_losses(out) -> list[float]:
+def _logged_losses(out, name: str = "loss") -> list[float]:
     """The per-step training losses TorchRL's CSV logger wrote (``scalars/train/loss.csv``)."""
-    path = next(p for p in (out / "logs").rglob("loss.csv") if p.parent.name == "train")
+    path = next(p for p in (out / "logs").rglob(f"{name}.csv") if p.parent.name == "train")
     return [float(line.split(",")[1]) for line in path.read_text().splitlines() if line]
 
 

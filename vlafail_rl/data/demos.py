@@ -65,7 +65,10 @@ _STEP_KEYS = ("obs", "action", "ee_pos", "ee_quat", "success")
 class _Recorder:
     """A thin gymnasium-style wrapper recording what a converter does to the env.
 
-    ``image_size`` > 0 records the first camera's RGB image of every step, resized to it.
+    ``image_size`` > 0 records the first camera's RGB image of every step, resized to it, and
+    the position of the task's manipulated object (``object_pos``, a training-only target
+    that teaches an image policy's encoder where the object is; tasks without an
+    ``_ood_primary`` hook record none).
     """
 
     def __init__(self, env: Any, image_size: int = 0) -> None:
@@ -77,12 +80,14 @@ class _Recorder:
     def clear(self) -> None:
         self.obs: list[torch.Tensor] = []
         self.pixels: list[torch.Tensor] = []
+        self.object_pos: list[torch.Tensor] = []
         self.actions: list[torch.Tensor] = []
         self.ee_pos: list[torch.Tensor] = []
         self.ee_quat: list[torch.Tensor] = []
         self.success: list[bool] = []
         self._last_obs: torch.Tensor | None = None
         self._last_pixels: torch.Tensor | None = None
+        self._last_object: torch.Tensor | None = None
 
     def _pose(self) -> None:
         tcp = self.unwrapped.agent.tcp.pose
@@ -97,7 +102,7 @@ class _Recorder:
 
     def _observe(self, obs: Any) -> None:
         """The state vector (and image) of a raw observation, as ``ManiSkillEnv`` reads it."""
-        self._last_pixels = None
+        self._last_pixels = self._last_object = None
         if isinstance(obs, torch.Tensor):  # "state" mode
             self._last_obs = obs[0].float().cpu()
         elif isinstance(obs, dict) and "sensor_data" in obs:  # "rgb" mode
@@ -110,6 +115,9 @@ class _Recorder:
             cams = obs["sensor_data"]
             rgb = cams[next(iter(cams))]["rgb"][0].cpu()
             self._last_pixels = resize_pixels(rgb, self.image_size) if self.image_size else rgb
+            primary = getattr(self.unwrapped, "_ood_primary", None)
+            if primary is not None:
+                self._last_object = primary().pose.p[0].float().cpu()
         else:  # "none" mode: {}
             self._last_obs = None
 
@@ -117,6 +125,8 @@ class _Recorder:
         self.obs.append(self._last_obs)
         if self._last_pixels is not None:
             self.pixels.append(self._last_pixels)
+        if self._last_object is not None:
+            self.object_pos.append(self._last_object)
         self._pose()
         self.actions.append(torch.as_tensor(action).reshape(-1).float().cpu())
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -217,6 +227,8 @@ class _DemoMaker:
         }
         if self.env.pixels:
             tensors["pixels"] = torch.stack(self.env.pixels)
+        if self.env.object_pos:
+            tensors["object_pos"] = torch.stack(self.env.object_pos)
         return {
             "seed": seed,
             "ok": True,
@@ -467,6 +479,8 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         lengths.append(int(meta["length"]))
     meta = first
     keys = _STEP_KEYS + (("pixels",) if meta["obs_mode"] == "rgb" else ())
+    if all("object_pos" in e for e in episodes):
+        keys += ("object_pos",)
     data = TensorDict(
         {k: torch.stack([e[k] for e in episodes]) for k in keys}, batch_size=[len(paths)]
     )
@@ -501,6 +515,7 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         "demo_lengths": lengths,
         "obs_dim": int(data["obs"].shape[-1]),
         "action_dim": int(data["action"].shape[-1]),
+        "object_pos": "object_pos" in keys,
         "versions": {
             "vlafail_rl": __version__,
             "mani_skill": mani_skill.__version__,
@@ -547,11 +562,15 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
     keys = {*_STEP_KEYS, "seed", "episode_id", "demo_length"}
     if obs_mode == "rgb":
         keys.add("pixels")
+    if doc.get("object_pos") is True:
+        keys.add("object_pos")
     data = load_memmap_readonly(path / "data", keys=keys)
     expected = {
         "obs": (doc["num_episodes"], doc["horizon"], doc["obs_dim"]),
         "action": (doc["num_episodes"], doc["horizon"], doc["action_dim"]),
     }
+    if "object_pos" in keys:
+        expected["object_pos"] = (doc["num_episodes"], doc["horizon"], 3)
     for key, shape in expected.items():
         if tuple(data[key].shape) != shape:
             raise ValueError(

@@ -88,7 +88,7 @@ class ManiSkillEnv(EnvBase):
 
     Args:
         task: task name (``"PickCube"``, ``"StackCube"``, ``"PushCube"``, ``"PullCube"``,
-            ``"LiftPegUpright"``, ``"PegInsertionSide"``).
+            ``"LiftPegUpright"``, ``"PegInsertionSide"``, ``"PlaceSphere"``).
         suite: ``"id"`` or an OOD suite (see :func:`vlafail_rl.envs.list_suites`).
         chunk: receding-horizon execution; None means one action per step.
         num_envs: environments in this instance (1 on ``physx_cpu``).

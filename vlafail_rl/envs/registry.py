@@ -143,7 +143,8 @@ def _spec(name: str, episode_length: int, mode: str, scale: bool = False) -> Tas
 
 
 # Horizons exceed the motion-planned demonstrations (seen: PickCube <= 74 steps, StackCube
-# <= 107, PushCube <= 72, PullCube <= 79, LiftPegUpright <= 183, PegInsertionSide <= 178).
+# <= 107, PushCube <= 72, PullCube <= 79, LiftPegUpright <= 183, PegInsertionSide <= 178,
+# PlaceSphere <= 137 on seeds 0-9).
 # The peg tasks need rotation, so their policies act in pd_ee_delta_pose.
 _TASKS: dict[str, TaskSpec] = dict(
     {
@@ -155,6 +156,7 @@ _TASKS: dict[str, TaskSpec] = dict(
             _spec("PullCube", 96, "pd_ee_delta_pos", scale=True),
             _spec("LiftPegUpright", 240, "pd_ee_delta_pose"),
             _spec("PegInsertionSide", 240, "pd_ee_delta_pose"),
+            _spec("PlaceSphere", 144, "pd_ee_delta_pos"),
         )
     }
 )

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from vlafail_rl.data.config import ACC_STARTS
 from vlafail_rl.training.config import PolicyArch
 
 __all__ = [
@@ -119,8 +120,10 @@ class ACCSettings:
         for name, a in [("ema", self.ema)] + [("ablation_ema", a) for a in self.ablation_ema]:
             if isinstance(a, (bool, str)) or not 0.0 <= a < 1.0:
                 raise ValueError(f"acc.{name} must lie in [0, 1), got {a!r}")
-        if self.start not in ("zero", "debiased"):
-            raise ValueError(f"acc.start must be one of zero, debiased; got {self.start!r}")
+        if self.start not in ACC_STARTS:
+            raise ValueError(
+                f"acc.start must be one of {', '.join(ACC_STARTS)}; got {self.start!r}"
+            )
         if any(isinstance(o, bool) or not isinstance(o, int) or o < 1 for o in self.overlaps):
             raise ValueError(f"acc.overlaps must be positive ints, got {self.overlaps!r}")
 
@@ -317,10 +320,11 @@ PRESETS: dict[str, PipelineConfig] = {
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.
     "default": PipelineConfig(collect=CollectSettings(ablation_executed=(4,))),
-    # The full benchmark of docs/results.md: all six tasks, three seeds. Sized for about an
-    # hour of a 2-core machine: 60 calibration rollouts (settings n = 20 and 50 rather than
-    # the paper's 20 and 100: the baselines' 32-sample replay dominates the cost) and 12 test
-    # rollouts per suite (8-9 suites, so 96-108 test episodes per task).
+    # The full benchmark of docs/results.md: six tasks, three seeds, the paper's two
+    # calibration settings (n = 20 and 100: 130 calibration rollouts give 100 successes at
+    # about 80% ID success) and 12 test rollouts per suite (8-9 suites, so 96-108 test
+    # episodes per task). PlaceSphere replaces PegInsertionSide, which no policy learned within
+    # the training budget (docs/envs.md). Hours on a 2-core machine.
     "full": PipelineConfig(
         tasks=(
             "PickCube",
@@ -328,14 +332,14 @@ PRESETS: dict[str, PipelineConfig] = {
             "PullCube",
             "StackCube",
             "LiftPegUpright",
-            "PegInsertionSide",
+            "PlaceSphere",
         ),
         run_dir=Path("runs/pipeline/full"),
         seeds=3,
         collect=CollectSettings(
-            calibration_rollouts=60, test_episodes=12, workers=2, ablation_executed=(4,)
+            calibration_rollouts=130, test_episodes=12, workers=2, ablation_executed=(4,)
         ),
-        calibration=CalibrationSettings(sizes=(20, 50)),
+        calibration=CalibrationSettings(sizes=(20, 100)),
     ),
 }
 

@@ -14,7 +14,7 @@ identical across seeds.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -66,7 +66,12 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
         here = {"path": str(path.resolve())}
         return {**cache.run("demos", inputs, lambda d: {**here, **inputs}), **here}
 
-    images = {"obs_mode": "rgb", "image_size": cfg.image_size} if cfg.obs_mode == "rgb" else {}
+    # rgb demos also record the object's position (a training target of the image encoder)
+    images = (
+        {"obs_mode": "rgb", "image_size": cfg.image_size, "object_pos": True}
+        if cfg.obs_mode == "rgb"
+        else {}
+    )
 
     def make(d: Path) -> dict[str, Any]:
         out = generate_demos(
@@ -75,12 +80,30 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
                 num=cfg.demos.num,
                 out_dir=d / "dataset",
                 workers=cfg.demos.workers,
-                **images,
+                obs_mode=cfg.obs_mode,
+                image_size=cfg.image_size,
             )
         )
         return {"path": str(out), "dataset": file_digest(out / "dataset.json")}
 
     return cache.run("demos", {"task": task, "num": cfg.demos.num, **images}, make)
+
+
+def _arch_key(cfg: PipelineConfig) -> str:
+    """The architecture a policy of this run depends on, as its cache key holds it.
+
+    The key has always held the dataclass's repr. A state policy has no image encoder, so its
+    key leaves out the image fields (added later), and state runs cached before them stay
+    cached.
+    """
+    arch = cfg.train.arch
+    if cfg.obs_mode == "rgb":
+        return repr(arch)
+    image_fields = ("image_pool", "object_head")
+    kept = (
+        f"{f.name}={getattr(arch, f.name)!r}" for f in fields(arch) if f.name not in image_fields
+    )
+    return f"{type(arch).__name__}({', '.join(kept)})"
 
 
 def _train_stage(
@@ -116,7 +139,7 @@ def _train_stage(
         "steps": cfg.train.steps,
         "batch_size": cfg.train.batch_size,
         "lr": cfg.train.lr,
-        "arch": cfg.train.arch,
+        "arch": _arch_key(cfg),
         "eval_episodes": cfg.train.eval_episodes,
         "seed": cfg.seed,
     }
@@ -366,13 +389,14 @@ def _scored_calibration_episodes(cfg: PipelineConfig, path: str | Path) -> list[
 def acc_grid(cfg: PipelineConfig, vmin: dict[str, Any]) -> list[dict[str, Any]]:
     """The ACC ablation grid: every ``acc.ablation_v_min`` x ``acc.ablation_ema`` x start,
     each with the name its scores are stored under."""
+    from vlafail_rl.data.config import ACC_STARTS
     from vlafail_rl.pipeline.config import VMIN_RULE
 
     grid = []
     for v in cfg.acc.ablation_v_min:
         label = "demos" if v == VMIN_RULE else f"{float(v):g}"
         for a in cfg.acc.ablation_ema:
-            for start in ("zero", "debiased"):
+            for start in ACC_STARTS:
                 grid.append(
                     {
                         "name": f"accgrid:v={label};ema={a:g};start={start}",

@@ -83,8 +83,11 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolic
         raise ValueError(f"{cfg_path} is not a vlafail flow-policy checkpoint config")
     if not isinstance(doc.get("config"), dict):
         raise ValueError(f"{cfg_path} has no policy config object under 'config'")
+    fields = dict(doc["config"])
+    if fields.get("image_size") and "image_pool" not in fields:
+        fields["image_pool"] = "mean"  # image checkpoints written before spatial softmax
     try:
-        config = FlowPolicyConfig(**doc["config"])
+        config = FlowPolicyConfig(**fields)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{cfg_path} has an invalid policy config: {err}") from None
     norm_path = path / "normalizer.safetensors"

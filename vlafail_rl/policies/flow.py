@@ -31,7 +31,9 @@ from torch import nn
 
 from vlafail_rl.policies.normalizer import Normalizer
 
-__all__ = ["REPLAY_BLOCK", "ChunkedFlowPolicy", "FlowPolicyConfig", "NoiseMode"]
+__all__ = ["IMAGE_POOLS", "REPLAY_BLOCK", "ChunkedFlowPolicy", "FlowPolicyConfig", "NoiseMode"]
+
+IMAGE_POOLS = ("spatial-softmax", "mean")
 
 NoiseMode = Literal["random", "fixed", "parallel"]
 _NOISE_MODES = ("random", "fixed", "parallel")
@@ -68,6 +70,14 @@ class FlowPolicyConfig:
         heads: attention heads (must divide ``width``).
         obs_tokens: observation tokens the state encoder produces.
         image_size: with RGB observations, the square image side (0: state only).
+        image_pool: how the image encoder turns its last feature map into a token:
+            ``"spatial-softmax"`` (default: the expected image coordinates of each channel's
+            activation, which keeps *where* things are, as Diffusion Policy and robomimic do)
+            or ``"mean"`` (global average pooling: it discards positions, and a PickCube
+            policy trained with it never found the cube; kept to load older checkpoints).
+        object_head: image policies: a linear head on the image token that training fits to
+            the manipulated object's position (``batch["object_pos"]``, in decimetres), so the
+            encoder learns where the object is; unused when acting and by the detectors.
         flow_steps: K, Euler steps when sampling.
         time_sampling: ``"uniform"`` (t ~ U[0, 1]) or ``"beta"`` (t = 1 - s, s ~ Beta(1.5, 1):
             more weight on noisy times, as pi0 does).
@@ -84,6 +94,8 @@ class FlowPolicyConfig:
     heads: int = 4
     obs_tokens: int = 2
     image_size: int = 0
+    image_pool: str = "spatial-softmax"
+    object_head: bool = False
     flow_steps: int = 10
     time_sampling: str = "uniform"
     noise_seed: int = 0
@@ -120,6 +132,12 @@ class FlowPolicyConfig:
             raise ValueError(
                 f"image_size must be 0 or a positive multiple of 8, got {self.image_size}"
             )
+        if self.image_pool not in IMAGE_POOLS:
+            raise ValueError(
+                f"image_pool must be one of {list(IMAGE_POOLS)}, got {self.image_pool!r}"
+            )
+        if self.object_head and not self.image_size:
+            raise ValueError("object_head needs an image encoder (image_size > 0)")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
 
@@ -134,22 +152,52 @@ def _time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
 
-class _ImageEncoder(nn.Module):
-    """A small CNN for ``[B, S, S, 3]`` uint8 images -> one token."""
+class _SpatialSoftmax(nn.Module):
+    """``[B, C, h, w]`` -> ``[B, 2C]``: each channel's softmax-weighted mean (x, y) in [-1, 1]."""
 
-    def __init__(self, width: int) -> None:
+    def __init__(self) -> None:
         super().__init__()
-        self.net = nn.Sequential(
+        self.temperature = nn.Parameter(torch.ones(()))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, c, h, w = x.shape
+        ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
+        xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
+        attn = torch.softmax(x.reshape(b, c, h * w) / self.temperature, dim=-1)
+        attn = attn.reshape(b, c, h, w)
+        ex = (attn.sum(dim=2) * xs).sum(dim=-1)  # [B, C]
+        ey = (attn.sum(dim=3) * ys).sum(dim=-1)
+        return torch.cat([ex, ey], dim=-1)
+
+
+class _ImageEncoder(nn.Module):
+    """A small CNN for ``[B, S, S, 3]`` uint8 images -> one token (see ``image_pool``)."""
+
+    def __init__(self, width: int, pool: str = "spatial-softmax") -> None:
+        super().__init__()
+        layers: list[nn.Module] = [
             nn.Conv2d(3, 32, 5, stride=2, padding=2),
             nn.GELU(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1),
             nn.GELU(),
-            nn.Conv2d(64, 64, 3, stride=2, padding=1),
-            nn.GELU(),
-            nn.AdaptiveAvgPool2d(1),
-            nn.Flatten(),
-            nn.Linear(64, width),
-        )
+        ]
+        if pool == "mean":
+            layers += [
+                nn.Conv2d(64, 64, 3, stride=2, padding=1),
+                nn.GELU(),
+                nn.AdaptiveAvgPool2d(1),
+                nn.Flatten(),
+                nn.Linear(64, width),
+            ]
+        else:  # keypoints at a quarter of the image side
+            layers += [
+                nn.Conv2d(64, 64, 3, stride=1, padding=1),
+                nn.GELU(),
+                nn.Conv2d(64, 32, 1),
+                _SpatialSoftmax(),
+                nn.Linear(64, width),
+            ]
+        self.net = nn.Sequential(*layers)
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         x = pixels.permute(0, 3, 1, 2).float() / 255.0
@@ -183,7 +231,8 @@ class ChunkedFlowPolicy(nn.Module):
             nn.GELU(),
             nn.Linear(2 * c.width, c.obs_tokens * c.width),
         )
-        self.image_encoder = _ImageEncoder(c.width) if c.image_size else None
+        self.image_encoder = _ImageEncoder(c.width, c.image_pool) if c.image_size else None
+        self.object_head = nn.Linear(c.width, 3) if c.object_head else None
         self.action_in = nn.Linear(c.action_dim, c.width)
         self.time_mlp = nn.Sequential(
             nn.Linear(c.width, c.width), nn.GELU(), nn.Linear(c.width, c.width)
@@ -259,7 +308,12 @@ class ChunkedFlowPolicy(nn.Module):
         self._queue = []
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-        """Flow-matching loss of a batch ``{"obs": [B, O], "action": [B, H, D]}`` (raw units)."""
+        """Training loss of a batch ``{"obs": [B, O], "action": [B, H, D]}`` (raw units).
+
+        The flow-matching loss, plus, with an ``object_head`` and ``batch["object_pos"]``
+        ``[B, 3]`` (metres), the mean squared error of the object position predicted from the
+        image token, in decimetres (logged as ``object_loss``).
+        """
         obs, chunk = batch["obs"], batch["action"]
         self._check_obs(obs)
         a1 = self.normalizer.normalize_action(chunk)
@@ -267,9 +321,16 @@ class ChunkedFlowPolicy(nn.Module):
         t = self._sample_time(a1.shape[0], a1.device)
         tt = t[:, None, None]
         a_t = (1 - tt) * a0 + tt * a1
-        v = self.velocity(self._context(obs, batch.get("pixels")), a_t, t)
-        loss = (v - (a1 - a0)).square().mean()
-        return loss, {"loss": float(loss.detach())}
+        ctx = self._context(obs, batch.get("pixels"))
+        v = self.velocity(ctx, a_t, t)
+        flow = (v - (a1 - a0)).square().mean()
+        logs = {"loss": float(flow.detach())}
+        if self.object_head is None or "object_pos" not in batch:
+            return flow, logs
+        predicted = self.object_head(ctx[:, -1])  # the image token is the last context token
+        object_loss = (predicted - 10.0 * batch["object_pos"]).square().mean()
+        logs["object_loss"] = float(object_loss.detach())
+        return flow + object_loss, logs
 
     def flow_loss(
         self,

@@ -30,6 +30,12 @@ class PolicyArch:
     time_sampling: Literal["uniform", "beta"] = "uniform"
     noise_seed: int = 0
     """Seed of the fixed prior noise a0*."""
+    image_pool: Literal["spatial-softmax", "mean"] = "spatial-softmax"
+    """Image policies: how the encoder pools its feature map (spatial-softmax keeps where
+    things are; mean discards it)."""
+    object_head: bool = True
+    """Image policies: also fit the manipulated object's position from the image token, where
+    the demos record it (training only; it teaches the encoder where the object is)."""
 
 
 @dataclass

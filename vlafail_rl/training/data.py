@@ -14,7 +14,9 @@ class ChunkWindows:
     Demos are padded to the horizon with stationary actions; windows running past the horizon
     repeat the last (stationary) action, so chunks near the end teach the policy to hold still.
     When the dataset holds camera images (``pixels`` ``[N, T, S, S, 3]`` uint8, from RGB demos),
-    every sample also carries ``pixels[t]`` (kept uint8; the policy's encoder scales them).
+    every sample also carries ``pixels[t]`` (kept uint8; the policy's encoder scales them),
+    and, where the dataset records it, the manipulated object's position ``object_pos[t]``
+    (a training-only target for the image encoder).
 
     Args:
         data: a demo dataset (batch ``[N]``; ``obs`` ``[N, T, O]``, ``action`` ``[N, T, D]``,
@@ -56,6 +58,14 @@ class ChunkWindows:
                     f"{tuple(pix.shape)} {pix.dtype}"
                 )
             self.pixels = pix.reshape(n * t, *pix.shape[2:])
+        self.object_pos: torch.Tensor | None = None
+        if "object_pos" in data.keys():
+            pos = torch.as_tensor(data["object_pos"]).float()
+            if pos.shape != (n, t, 3):
+                raise ValueError(
+                    f"expected object_pos [N, T, 3] with N, T = {n}, {t}, got {tuple(pos.shape)}"
+                )
+            self.object_pos = pos.reshape(n * t, 3)
 
     @property
     def image_size(self) -> int:
@@ -69,4 +79,6 @@ class ChunkWindows:
         out = {"obs": self.obs[index], "action": self.chunks[index]}
         if self.pixels is not None:
             out["pixels"] = self.pixels[index]
+        if self.object_pos is not None:
+            out["object_pos"] = self.object_pos[index]
         return out

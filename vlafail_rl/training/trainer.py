@@ -144,11 +144,20 @@ def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
             )
         return policy.train()
     # PolicyArch holds FlowPolicyConfig's architecture fields; the data fixes the sizes.
+    arch = asdict(cfg.arch)
+    # the object head needs images and the demos' object positions to learn from
+    arch["object_head"] = bool(arch["object_head"] and image_size and "object_pos" in data.keys())
+    if cfg.arch.object_head and image_size and not arch["object_head"]:
+        logger.warning(
+            "%s records no object positions (RGB demos made before they were recorded): "
+            "training the image policy without its object head",
+            cfg.data,
+        )
     config = FlowPolicyConfig(
         obs_dim=doc["obs_dim"],
         action_dim=doc["action_dim"],
         image_size=image_size,
-        **asdict(cfg.arch),
+        **arch,
     )
     normalizer = Normalizer.fit(torch.as_tensor(data["obs"]), torch.as_tensor(data["action"]))
     return ChunkedFlowPolicy(config, normalizer)
@@ -198,6 +207,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         if step % cfg.log_every == 0 or step == cfg.steps - 1:
             bar.set_postfix(loss=f"{running:.4f}")
             values = {
+                **{f"train/{k}": v for k, v in logs.items() if k != "loss"},
                 "train/loss": logs["loss"],
                 "train/grad_norm": float(grad_norm),
                 "train/lr": _lr_at(step, cfg),

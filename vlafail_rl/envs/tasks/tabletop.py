@@ -1,4 +1,4 @@
-"""The six vlafail tabletop tasks: ManiSkill3 tasks with out-of-distribution options.
+"""The vlafail tabletop tasks: ManiSkill3 tasks with out-of-distribution options.
 
 Each class is the ManiSkill task unchanged at default options (the in-distribution suite) plus
 :class:`~vlafail_rl.envs.tasks.ood.OODMixin`'s perturbation families. They are registered
@@ -12,6 +12,7 @@ from __future__ import annotations
 from mani_skill.envs.tasks.tabletop.lift_peg_upright import LiftPegUprightEnv
 from mani_skill.envs.tasks.tabletop.peg_insertion_side import PegInsertionSideEnv
 from mani_skill.envs.tasks.tabletop.pick_cube import PickCubeEnv
+from mani_skill.envs.tasks.tabletop.place_sphere import PlaceSphereEnv
 from mani_skill.envs.tasks.tabletop.pull_cube import PullCubeEnv
 from mani_skill.envs.tasks.tabletop.push_cube import PushCubeEnv
 from mani_skill.envs.tasks.tabletop.stack_cube import StackCubeEnv
@@ -22,6 +23,7 @@ __all__ = [
     "VLAFailLiftPegUpright",
     "VLAFailPegInsertionSide",
     "VLAFailPickCube",
+    "VLAFailPlaceSphere",
     "VLAFailPullCube",
     "VLAFailPushCube",
     "VLAFailStackCube",
@@ -166,3 +168,26 @@ class VLAFailPegInsertionSide(OODMixin, PegInsertionSideEnv):
 
     def _ood_primary(self):
         return self.peg
+
+
+class VLAFailPlaceSphere(OODMixin, PlaceSphereEnv):
+    """Pick up a ball and drop it into a small shallow bin (a round object that rolls).
+
+    **Randomizations:**
+    - the ball's xy in [-0.1, -0.05] x [-0.1, 0.1]; the bin's xy in [0, 0.1] x [-0.1, 0.1];
+    - OOD (layout): the ball shifted sideways so that its |y| lies in
+      [0.1, ``layout_scale`` x 0.1] (x stays in the training range, clear of the bin);
+    - OOD (object): the ball's mass x ``mass_scale`` and ``friction`` (size is fixed);
+    - OOD (scene): ``num_distractors`` cubes around the ball.
+
+    **Success Conditions:**
+    - the ball rests in the bin (xy within 0.005 m of the bin's centre, on its floor), is
+      static and not grasped.
+    """
+
+    ood_spawn = ((-0.075, 0.0), (0.025, 0.1))
+    ood_ring_axes = (1,)  # sideways only: along x the ball would reach the bin
+    ood_free_axis_in_range = True
+
+    def _ood_primary(self):
+        return self.obj
