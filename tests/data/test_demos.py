@@ -96,6 +96,28 @@ def test_interrupted_generation_resumes_without_loss_or_duplicates(tmp_path):
     assert not list(episodes.glob("*.tmp"))
 
 
+def test_demo_workers_exit_when_their_parent_is_killed(tmp_path):
+    """SIGKILL of the parent alone (no process group kill) leaves no planning orphans."""
+    import psutil
+
+    cmd = [sys.executable, "-m", "vlafail_rl.cli.main", "demos", "--task", "PickCube"]
+    cmd += ["--num", "50", "--workers", "2", "--out", str(tmp_path / "pick")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    parent = psutil.Process(proc.pid)
+    episodes = tmp_path / "pick" / "episodes"
+    deadline = time.time() + 120
+    while time.time() < deadline and not list(episodes.glob("*.safetensors")):
+        time.sleep(0.2)  # the workers are up and planning
+    workers = [c for c in parent.children(recursive=True) if "python" in c.name().lower()]
+    assert workers, "no worker processes found"
+    proc.kill()
+    proc.wait()
+    gone, alive = psutil.wait_procs(workers, timeout=20)
+    for p in alive:  # do not leave them behind if the test fails
+        p.kill()
+    assert not alive, [p.pid for p in alive]
+
+
 def test_demo_after_a_grasping_demo_starts_from_a_fresh_reset_observation():
     """A worker's second demo must not carry the first demo's contacts into its first
     observation (PickCube's is-grasped entry read 1.0 there before the fix)."""

@@ -271,7 +271,23 @@ def _init_worker(
 ) -> None:
     global _WORKER
     torch.set_num_threads(1)
+    _exit_with_parent()
     _WORKER = _DemoMaker(task, control_mode, horizon, "id", obs_mode, image_size)
+
+
+def _exit_with_parent(poll_seconds: float = 1.0) -> None:
+    """Ends this worker process soon after its parent dies (killed or terminated, the
+    parent cannot shut its pool down, and the workers would go on planning as orphans)."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_seconds)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _work(seed: int) -> dict[str, Any]:
