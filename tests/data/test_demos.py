@@ -112,7 +112,7 @@ def test_demo_workers_exit_when_their_parent_is_killed(tmp_path):
     assert workers, "no worker processes found"
     proc.kill()
     proc.wait()
-    gone, alive = psutil.wait_procs(workers, timeout=20)
+    _, alive = psutil.wait_procs(workers, timeout=20)
     for p in alive:  # do not leave them behind if the test fails
         p.kill()
     assert not alive, [p.pid for p in alive]
