@@ -55,16 +55,16 @@ def test_a_suite_restricted_to_tasks_and_kwargs(slow_arm):
 
 @pytest.mark.slow
 def test_registered_maniskill_task_runs_with_the_actuation_suites():
-    register_task("PlaceSphere", "PlaceSphere-v1", 48, "pd_ee_delta_pos")
+    register_task("PokeCube", "PokeCube-v1", 48, "pd_ee_delta_pos")
     try:
         # its class takes none of the physical suites' kwargs: only actuation/sensing apply
-        assert list_suites("PlaceSphere") == ["id", "obs-noise", "action-noise", "latency"]
-        env = ManiSkillEnv("PlaceSphere", "latency", chunk=ChunkConfig(16, 8), seed=0)
+        assert list_suites("PokeCube") == ["id", "obs-noise", "action-noise", "latency"]
+        env = ManiSkillEnv("PokeCube", "latency", chunk=ChunkConfig(16, 8), seed=0)
         td = env.rollout(6)  # 48 steps = 6 queries: the episode ends at its length
         env.close()
         assert bool(td["next", "truncated"][-1]) and not bool(td["next", "truncated"][:-1].any())
     finally:
-        unregister_task("PlaceSphere")
+        unregister_task("PokeCube")
 
 
 @pytest.mark.slow

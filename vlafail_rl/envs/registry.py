@@ -254,7 +254,7 @@ def register_task(
 
     Args:
         name: the short name to pass to the CLI, the pipeline and :class:`ManiSkillEnv`.
-        env_id: its gymnasium id (``"PlaceSphere-v1"``).
+        env_id: its gymnasium id (``"PokeCube-v1"``).
         episode_length: fixed episode length T in control steps (a multiple of R).
         control_mode: the control mode policies and demonstrations use.
         base_env_id: the task whose motion planner makes its demos (default ``env_id``).
@@ -266,10 +266,10 @@ def register_task(
         replace: allow replacing a registered task of that name.
 
     Example:
-        >>> spec = register_task("PlaceSphere", "PlaceSphere-v1", 96, "pd_ee_delta_pos")
-        >>> list_suites("PlaceSphere")
+        >>> spec = register_task("PokeCube", "PokeCube-v1", 96, "pd_ee_delta_pos")
+        >>> list_suites("PokeCube")
         ['id', 'obs-noise', 'action-noise', 'latency']
-        >>> unregister_task("PlaceSphere")
+        >>> unregister_task("PokeCube")
     """
     if name in _TASKS and not replace:
         raise ValueError(f"a task named {name!r} is registered already (pass replace=True)")
