@@ -14,7 +14,7 @@ class Demos:
     """Generate successful demonstrations with ManiSkill's motion planner, padded to the horizon."""
 
     task: str = "PickCube"
-    """Task name (`vlafail suites` lists them): PickCube, StackCube, PlaceSphere, ..."""
+    """Task name (vlafail suites lists them): PickCube, StackCube, PlaceSphere, ..."""
     num: int = 10
     """Successful demos wanted."""
     out: Path | None = None
