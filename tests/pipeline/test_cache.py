@@ -199,6 +199,11 @@ def test_moved_run_folder_gives_task_results_at_the_new_place(tmp_path, monkeypa
     for stage in ("train", "thresholds", "scores-seed0", "evaluate"):
         cache.run(stage, {}, file_stage(stage))
     cache.run("rollouts-test-id", {}, lambda d: {"path": str(d), "suite": "id"})
+    # the R ablation's own test rollouts and results (R = 12 sorts after R = 4 as a number)
+    cache.run("rollouts-test-id-R4", {}, lambda d: {"path": str(d), "suite": "id"})
+    for r in (12, 4):
+        cache.run(f"ablation-R{r}", {}, file_stage(f"ablation-R{r}"))
+    cache.run("acc-vmin", {}, lambda d: {"v_min": 0.01, "rule": "demos"})
     shutil.move("run", "elsewhere")
     for stage in ("thresholds", "evaluate"):  # decoys at the old place
         Path("run/PushCube", stage).mkdir(parents=True)
@@ -208,6 +213,9 @@ def test_moved_run_folder_gives_task_results_at_the_new_place(tmp_path, monkeypa
     assert Path(got["thresholds"]["path"]).read_text() == "thresholds"
     assert [t["path"] for t in got["tests"]] == ["elsewhere/PushCube/rollouts-test-id"]
     assert got["scores"][0]["path"] == "elsewhere/PushCube/scores-seed0/scores-seed0"
+    assert list(got["executed_ablation"]) == ["4", "12"]  # what run_task returns, rebuilt
+    assert Path(got["executed_ablation"]["4"]["path"]).read_text() == "ablation-R4"
+    assert got["acc_vmin"]["v_min"] == 0.01
 
 
 _HOLD = (

@@ -14,6 +14,7 @@ One writer per run folder: :func:`run_pipeline` and :func:`report_from_cache` ho
 from __future__ import annotations
 
 import logging
+import re
 from pathlib import Path
 from typing import Any
 
@@ -185,14 +186,24 @@ def load_task_results(run_dir: Path, task: str) -> dict[str, Any] | None:
         if res is None:
             break
         scores.append(res)
+    executed = {}  # the R ablations (ablation-R<r>), in the order of R
+    for d in sorted(root.glob("ablation-R*"), key=lambda d: int(d.name.removeprefix("ablation-R"))):
+        if (res := stage_result(d)) is not None:
+            executed[d.name.removeprefix("ablation-R")] = res
     return {
         "task": task,
         "train": stage_result(root / "train") or {},
         "thresholds": stage_result(root / "thresholds"),
+        "acc_vmin": stage_result(root / "acc-vmin"),
         "llmd": llmd,
-        "tests": [r for d in sorted(root.glob("rollouts-test-*")) if (r := stage_result(d))],
+        "tests": [  # the main R's test rollouts (the R ablation's end in -R<r>)
+            r
+            for d in sorted(root.glob("rollouts-test-*"))
+            if not re.search(r"-R\d+$", d.name) and (r := stage_result(d))
+        ],
         "scores": scores,
         "metrics": metrics,
+        "executed_ablation": executed,
         "events": [],
     }
 
