@@ -159,6 +159,24 @@ def test_spatial_softmax_is_the_softmax_weighted_mean_pixel_position():
     peak = torch.full((1, 1, 4, 5), -1e4)
     peak[0, 0, 3, 1] = 0.0
     torch.testing.assert_close(pool(peak).detach(), torch.tensor([[-0.5, 1.0]]))
+    # the grids are kept between calls and rebuilt for a new map size
+    grids = pool._grids
+    pool(peak)
+    assert pool._grids is grids
+    wide = torch.full((1, 1, 2, 3), -1e4)
+    wide[0, 0, 0, 2] = 0.0
+    torch.testing.assert_close(pool(wide).detach(), torch.tensor([[1.0, -1.0]]))
+
+
+def test_image_pool_names_agree_between_policy_and_training_config():
+    import typing
+
+    from vlafail_rl.policies.flow import IMAGE_POOLS
+    from vlafail_rl.training.config import PolicyArch
+
+    hint = typing.get_type_hints(PolicyArch)["image_pool"]
+    assert set(typing.get_args(hint)) == set(IMAGE_POOLS)
+    assert PolicyArch().image_pool == FlowPolicyConfig(obs_dim=1, action_dim=1).image_pool
 
 
 def image_tiny(**kw) -> ChunkedFlowPolicy:

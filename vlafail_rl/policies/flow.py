@@ -158,11 +158,29 @@ class _SpatialSoftmax(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.temperature = nn.Parameter(torch.ones(()))
+        # coordinate grids, built on the first call and kept while shape, device and dtype hold
+        # (plain attributes, not buffers: checkpoints stay as they were)
+        self._grids: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def _coords(self, h: int, w: int, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        g = self._grids
+        if (
+            g is None
+            or g[0].numel() != h
+            or g[1].numel() != w
+            or g[0].device != like.device
+            or g[0].dtype != like.dtype
+        ):
+            g = (
+                torch.linspace(-1.0, 1.0, h, device=like.device, dtype=like.dtype),
+                torch.linspace(-1.0, 1.0, w, device=like.device, dtype=like.dtype),
+            )
+            self._grids = g
+        return g
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, c, h, w = x.shape
-        ys = torch.linspace(-1.0, 1.0, h, device=x.device, dtype=x.dtype)
-        xs = torch.linspace(-1.0, 1.0, w, device=x.device, dtype=x.dtype)
+        ys, xs = self._coords(h, w, x)
         attn = torch.softmax(x.reshape(b, c, h * w) / self.temperature, dim=-1)
         attn = attn.reshape(b, c, h, w)
         ex = (attn.sum(dim=2) * xs).sum(dim=-1)  # [B, C]
