@@ -351,4 +351,12 @@ def test_more_seeds_add_only_the_new_seed_stages_and_the_report_rebuilds_from_ca
 
     rebuilt = report_from_cache(cfg.run_dir, ("PushCube", "PickCube"), cfg.run_dir / "again")
     assert rebuilt["missing"] == ["PickCube"] and len(rebuilt["runs"][0]["scores"]) == 3
-    assert "Table 1 analogue" in Path(rebuilt["report"]["markdown"]).read_text()
+    text = Path(rebuilt["report"]["markdown"]).read_text()
+    assert "Table 1 analogue" in text
+    # the stage-time table's total is every stage record's seconds of the task (none left out)
+    recorded = sum(
+        json.loads(f.read_text())["seconds"]
+        for f in (cfg.run_dir / "PushCube").glob("*/stage.json")
+    )
+    total_row = next(line for line in text.splitlines() if line.startswith("| **total** |"))
+    assert total_row.split(" | ")[1].strip("*").split(" (")[0] == f"{recorded:.0f}"

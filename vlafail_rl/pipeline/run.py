@@ -22,6 +22,7 @@ from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, json
 from vlafail_rl.pipeline.cache import StageCache, stage_hook, stage_result
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages import run_task
+from vlafail_rl.pipeline.timing import stage_seconds, stage_times_section
 
 __all__ = ["load_task_results", "report_from_cache", "run_pipeline"]
 
@@ -133,12 +134,17 @@ def _stages(cfg: PipelineConfig) -> tuple[list[dict[str, Any]], dict[str, Any], 
         "figures": cfg.figures,
         "alpha": cfg.calibration.cp_alpha,
         "overhead": overhead.read_text() if overhead.is_file() else None,
+        "stage_seconds": {t: stage_seconds(cfg.run_dir / t) for t in cfg.tasks},
     }
 
     def make(d: Path) -> dict[str, Any]:
         from vlafail_rl.report.build import build_report
 
-        extra = [s for s in [_overhead_section(overhead)] if s is not None]
+        extra = [
+            s
+            for s in [_overhead_section(overhead), stage_times_section(cfg.run_dir, cfg.tasks)]
+            if s is not None
+        ]
         paths = build_report(d, runs, _report_config(cfg.to_dict()), cfg.figures, extra)
         return {k: str(v) for k, v in paths.items()}
 
@@ -258,7 +264,12 @@ def _report_from_cache(
         "tasks": [r["task"] for r in runs],
         "seeds_per_task": {r["task"]: len(r["scores"]) for r in runs},
     }
-    extra = [s for s in [_overhead_section(run_dir / "overhead.json")] if s is not None]
+    found = [r["task"] for r in runs]
+    extra = [
+        s
+        for s in [_overhead_section(run_dir / "overhead.json"), stage_times_section(run_dir, found)]
+        if s is not None
+    ]
     paths = build_report(out, runs, config, figures, extra)
     report = {k: str(v) for k, v in paths.items()}
     mode = wandb_mode or config.get("wandb_mode") or "offline"
