@@ -59,6 +59,30 @@ def test_bad_task_and_mixed_directories(tmp_path):
         load_dataset(tmp_path / "nothing")
 
 
+def test_demos_in_a_suite_are_recorded_in_its_scene(tmp_path):
+    with pytest.raises(ValueError, match=r"unknown suite 'nope'.*valid suites: id, layout"):
+        DemoConfig(task="PushCube", suite="nope")
+    with pytest.raises(ValueError, match="obs_mode='rgb'"):
+        DemoConfig(task="PushCube", suite="recolor")  # image-only, with state demos
+    path = generate_demos(
+        DemoConfig(task="PushCube", num=1, out_dir=tmp_path, suite="layout", max_seeds=8),
+        progress=False,
+    )
+    data, doc = load_dataset(path)
+    assert doc["suite"] == "layout"
+    seed = int(data["seed"][0])
+    # the first observation is the layout suite's reset of that seed, not the ID one
+    layout = ManiSkillEnv("PushCube", suite="layout")
+    ident = ManiSkillEnv("PushCube")
+    want, other = layout.reset_with_seed(seed), ident.reset_with_seed(seed)
+    layout.close()
+    ident.close()
+    torch.testing.assert_close(data["obs"][0, 0], want["observation"])
+    assert not torch.allclose(data["obs"][0, 0], other["observation"])
+    with pytest.raises(ValueError, match="already holds demos with suite='layout', not 'id'"):
+        generate_demos(DemoConfig(task="PushCube", num=2, out_dir=tmp_path), progress=False)
+
+
 def test_interrupted_generation_resumes_without_loss_or_duplicates(tmp_path):
     out = tmp_path / "pick"
     cmd = [

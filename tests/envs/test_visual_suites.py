@@ -10,6 +10,8 @@ from mani_skill.utils.sapien_utils import look_at
 from vlafail_rl.envs import TASKS, ManiSkillEnv, get_suite, list_suites
 from vlafail_rl.envs.registry import IMAGE_ONLY_FAMILIES, SUITES
 from vlafail_rl.envs.tasks.ood import moved_camera_pose
+from vlafail_rl.envs.tasks.tabletop import WORKSPACE_CAMERA, VLAFailPickCube
+from vlafail_rl.policies.module import resize_pixels
 
 NEW_SUITES = ("camera-shift", "camera-orbit", "table-color")
 RESETS = 2
@@ -26,13 +28,16 @@ def frames() -> dict[str, dict[str, torch.Tensor]]:
     """The first frames of PickCube (base seed 0) per suite, plus ``floor`` (the floor_color
     option, which no suite uses) and ``id-again`` (an ``id`` env built after the others:
     repainting one env's table must not leak into envs built later in the same process)."""
-    settings = [(s, s, {}) for s in ("id", *NEW_SUITES)]
-    settings += [("floor", "id", {"floor_color": (0.8, 0.1, 0.8, 1.0)}), ("id-again", "id", {})]
+    settings = [(s, "PickCube", s, {}) for s in ("id", *NEW_SUITES)]
+    settings += [("id-again", "PickCube", "id", {})]
+    # PickCube's workspace camera sees no floor: StackCube keeps ManiSkill's wide view
+    floor = {"floor_color": (0.8, 0.1, 0.8, 1.0)}
+    settings += [("floor-base", "StackCube", "id", {}), ("floor", "StackCube", "id", floor)]
     envs, out = [], {}
-    for key, suite, task_kwargs in settings:
+    for key, task, suite, task_kwargs in settings:
         envs.append(
             ManiSkillEnv(
-                "PickCube",
+                task,
                 suite,
                 obs_mode="rgb",
                 render_backend="cpu",
@@ -42,6 +47,9 @@ def frames() -> dict[str, dict[str, torch.Tensor]]:
             )
         )
         out[key] = first_frames(envs[-1])
+        camera = envs[-1]._env.unwrapped._sensor_configs["base_camera"]
+        out[key]["camera_p"] = camera.pose.p.reshape(3).clone()
+        out[key]["camera_fov"] = torch.tensor(camera.fov)
     # Closed only now: while one env lives, the next reuses SAPIEN's renderer (~1 s per env
     # instead of ~10 s for a fresh renderer on the CPU Vulkan device).
     for env in envs:
@@ -82,11 +90,28 @@ def test_table_color_repaints_the_table_not_the_state(frames):
 
 @pytest.mark.slow
 def test_floor_color_repaints_the_floor_seen_beyond_the_table(frames):
-    base, painted = frames["id"], frames["floor"]
+    base, painted = frames["floor-base"], frames["floor"]
     assert_same_state(base, painted)
     changed = (base["pixels"] != painted["pixels"]).any(-1)  # [resets, H, W]
     assert changed[0].sum() > 1000  # the floor fills the top of the image (seen: ~5400 pixels)
     assert changed[0, :64].sum() > 10 * changed[0, 64:].sum()  # the table (bottom) is not hit
+
+
+@pytest.mark.slow
+def test_pickcube_images_come_from_the_workspace_camera_and_camera_suites_move_it(frames):
+    eye, _, fov = WORKSPACE_CAMERA
+    assert VLAFailPickCube.image_camera == WORKSPACE_CAMERA
+    assert float(frames["id"]["camera_fov"]) == pytest.approx(fov)
+    torch.testing.assert_close(frames["id"]["camera_p"], torch.tensor(eye))
+    # the shift is applied to the workspace camera, not to ManiSkill's
+    moved = frames["camera-shift"]["camera_p"] - frames["id"]["camera_p"]
+    torch.testing.assert_close(moved, torch.tensor([0.0, 0.04, 0.03]))
+    assert float(frames["camera-shift"]["camera_fov"]) == pytest.approx(fov)
+    assert float(frames["floor-base"]["camera_fov"]) == pytest.approx(np.pi / 2)  # ManiSkill's
+    # the red cube covers about 5 x 5 pixels of the policy's 64 x 64 image (2 x 2 at 90 deg)
+    pix = resize_pixels(frames["id"]["pixels"], 64).int()
+    red = (pix[..., 0] > 150) & (pix[..., 1] < 60) & (pix[..., 2] < 60)
+    assert (red.sum((-1, -2)) >= 16).all(), red.sum((-1, -2))
 
 
 @pytest.mark.parametrize("suite", NEW_SUITES)

@@ -51,6 +51,61 @@ def test_chunk_windows_carry_pixels():
         ChunkWindows(data, 3)
 
 
+def test_cached_image_tokens_are_the_encoders_and_give_the_same_loss():
+    from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+
+    torch.manual_seed(0)
+    n, t = 2, 6
+    data = TensorDict(
+        {
+            "obs": torch.randn(n, t, 4),
+            "action": torch.randn(n, t, 2),
+            "pixels": torch.randint(0, 256, (n, t, 16, 16, 3), dtype=torch.uint8),
+            "object_pos": torch.randn(n, t, 3) * 0.1,
+        },
+        [n],
+    )
+    config = FlowPolicyConfig(
+        obs_dim=4, action_dim=2, chunk_length=3, executed=2, width=16, depth=1, heads=2,
+        image_size=16, object_head=True,
+    )  # fmt: skip
+    norm = Normalizer.fit(data["obs"].reshape(-1, 4), data["action"].reshape(-1, 2))
+    policy = ChunkedFlowPolicy(config, norm)
+    w = ChunkWindows(data, 3)
+    assert w.frames_per_demo == t
+    idx = torch.tensor([0, 5, 7, 11])
+    plain = w.batch(idx)
+    w.cache_image_tokens(policy.image_encoder, block=5)  # blocks that do not divide 12
+    cached = w.batch(idx)
+    assert "pixels" not in cached and cached["image_tokens"].shape == (4, 1, 16)
+    for i, j in enumerate(idx.tolist()):  # sample j's token is the encoder's of image j
+        want = policy.image_encoder(w.pixels[j : j + 1])[0]
+        torch.testing.assert_close(cached["image_tokens"][i], want)
+    assert not cached["image_tokens"].requires_grad
+    torch.manual_seed(1)
+    loss_plain, logs_plain = policy(plain)
+    torch.manual_seed(1)
+    loss_cached, logs_cached = policy(cached)
+    torch.testing.assert_close(loss_cached, loss_plain)
+    assert logs_cached["object_loss"] == pytest.approx(logs_plain["object_loss"], rel=1e-5)
+    # object_loss from the definition: squared error in decimetres
+    tokens = policy.image_encoder(plain["pixels"])[:, 0]
+    brute = ((policy.object_head(tokens) - 10 * plain["object_pos"]) ** 2).mean()
+    torch.testing.assert_close(policy.object_loss(tokens, plain["object_pos"]), brute)
+    with pytest.raises(ValueError, match="block must be >= 1, got 0"):
+        w.cache_image_tokens(policy.image_encoder, block=0)
+    state = ChunkWindows(TensorDict({"obs": data["obs"], "action": data["action"]}, [n]), 3)
+    with pytest.raises(ValueError, match="no images"):
+        state.cache_image_tokens(policy.image_encoder)
+
+
+def test_encoder_stage_config_is_validated(tmp_path):
+    with pytest.raises(ValueError, match="encoder_steps must be >= 0, got -1"):
+        TrainConfig(out=tmp_path / "a", encoder_steps=-1)
+    with pytest.raises(ValueError, match=r"encoder_lr must be > 0, got 0\.0"):
+        TrainConfig(out=tmp_path / "a", encoder_lr=0.0)
+
+
 def test_demo_config_validation():
     with pytest.raises(ValueError, match=r"obs_mode must be one of .*'depth'"):
         DemoConfig(obs_mode="depth")
@@ -93,6 +148,8 @@ def rgb_trained(rgb_demos, tmp_path_factory):
         eval_episodes=1,
         wandb=False,
         arch=PolicyArch(width=32, depth=1, heads=2, flow_steps=4),
+        encoder_steps=30,
+        encoder_lr=3e-3,
     )
     return train(cfg, progress=False), cfg
 
@@ -128,17 +185,57 @@ def test_tiny_rgb_policy_trains_and_evaluates_in_rgb(rgb_trained):
     assert policy.config.image_size == IMAGE and policy.image_encoder is not None
     assert policy.config.image_pool == "spatial-softmax" and policy.object_head is not None
     assert meta["obs_mode"] == "rgb" and summary["eval_episodes"] == 1
-    assert _logged_losses(cfg.out, "object_loss")[-1] < _logged_losses(cfg.out, "object_loss")[0]
+    # the encoder stage: encoder and object head alone, fitted to the object positions
+    encoder_losses = _logged_losses(cfg.out, "object_loss", stage="encoder")
+    assert len(encoder_losses) == cfg.encoder_steps and summary["encoder_steps"] == 30
+    assert sum(encoder_losses[-5:]) < 0.7 * sum(encoder_losses[:5]), encoder_losses
+    # then frozen: the policy stage's object loss is that of the frozen head (it only varies
+    # with the batch), and the saved encoder and head are the stage's, as the summary's
+    # first-frame error recomputed from the checkpoint shows
+    object_losses = torch.tensor(_logged_losses(cfg.out, "object_loss"))
+    assert len(object_losses) == cfg.steps
+    assert object_losses.max() < 1.5 * encoder_losses[-1]
+    data, _ = load_dataset(cfg.data)
+    with torch.no_grad():
+        predicted = policy.object_head(policy.image_encoder(data["pixels"][:, 0])[:, 0]) / 10
+    error = (predicted - data["object_pos"][:, 0])[:, :2].abs().mean() * 100
+    assert float(error) == pytest.approx(summary["encoder_first_frame_error_cm"], rel=1e-4)
+    assert meta["encoder_first_frame_error_cm"] == summary["encoder_first_frame_error_cm"]
+    assert 0 < summary["encoder_seconds"] < summary["train_seconds"]
     losses = _logged_losses(cfg.out)
     assert len(losses) == cfg.steps and all(torch.isfinite(torch.tensor(losses)))
     first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
     assert last < 0.7 * first, (first, last)
 
 
-def _logged_losses(out, name: str = "loss") -> list[float]:
-    """The per-step training losses TorchRL's CSV logger wrote (``scalars/train/loss.csv``)."""
-    path = next(p for p in (out / "logs").rglob(f"{name}.csv") if p.parent.name == "train")
+def _logged_losses(out, name: str = "loss", stage: str = "train") -> list[float]:
+    """The per-step losses TorchRL's CSV logger wrote (``scalars/<stage>/<name>.csv``)."""
+    path = next(p for p in (out / "logs").rglob(f"{name}.csv") if p.parent.name == stage)
     return [float(line.split(",")[1]) for line in path.read_text().splitlines() if line]
+
+
+@pytest.mark.slow
+def test_without_the_encoder_stage_the_encoder_trains_with_the_policy(rgb_demos, tmp_path):
+    cfg = TrainConfig(
+        task="PickCube",
+        data=rgb_demos,
+        out=tmp_path / "joint",
+        steps=30,
+        batch_size=32,
+        lr=2e-3,
+        warmup=5,
+        weight_ema=0.0,
+        log_every=1,
+        eval_episodes=1,
+        wandb=False,
+        arch=PolicyArch(width=32, depth=1, heads=2, flow_steps=4),
+        encoder_steps=0,
+    )
+    summary = train(cfg, progress=False)
+    assert summary["encoder_steps"] == 0 and "encoder_seconds" not in summary
+    assert not list((cfg.out / "logs").rglob("encoder"))
+    object_losses = _logged_losses(cfg.out, "object_loss")
+    assert sum(object_losses[-5:]) < 0.7 * sum(object_losses[:5]), object_losses
 
 
 @pytest.mark.slow

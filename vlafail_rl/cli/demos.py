@@ -31,6 +31,8 @@ class Demos:
     """state, or rgb: also store every step's camera image (pixels) for image policies."""
     image_size: int = 64
     """With rgb: side of the stored images (the 128x128 camera, area-downsampled; 0 keeps 128)."""
+    suite: str = "id"
+    """Suite whose scene the demos are planned and recorded in (vlafail suites lists them)."""
 
     def run(self) -> Path:
         from vlafail_rl.data.demos import generate_demos
@@ -45,6 +47,7 @@ class Demos:
             workers=self.workers,
             obs_mode=self.obs_mode,
             image_size=self.image_size,
+            suite=self.suite,
         )
         return generate_demos(cfg)
 
@@ -58,7 +61,11 @@ def main(cmd: Demos) -> None:
     obs = doc.get("obs_mode", "state")
     if obs == "rgb":
         obs = f"rgb {doc['image_size']}x{doc['image_size']}"
+    if doc.get("suite", "id") != "id":
+        obs += f" observations, suite {doc['suite']}"
+    else:
+        obs += " observations"
     print(
-        f"{doc['num_episodes']} {doc['task']} demos ({doc['control_mode']}, {obs} observations, "
+        f"{doc['num_episodes']} {doc['task']} demos ({doc['control_mode']}, {obs}, "
         f"horizon {doc['horizon']}, demo lengths {min(lengths)}-{max(lengths)} steps) in {path}"
     )

@@ -63,6 +63,10 @@ class DemoConfig:
         image_size: with ``"rgb"``, the stored image side: the 128 x 128 camera image is
             area-downsampled to it (0 keeps the camera's 128; must be a multiple of 8, as the
             policy's image encoder requires). Ignored with ``"state"``.
+        suite: the suite whose scene the demos are planned and recorded in (default ``"id"``;
+            image-only suites need ``obs_mode="rgb"``). A suite registered at run time
+            (:func:`~vlafail_rl.envs.registry.register_suite`) exists only in its own process,
+            so it needs ``workers=1``.
     """
 
     task: str = "PickCube"
@@ -75,9 +79,10 @@ class DemoConfig:
     workers: int = 1
     obs_mode: Literal["state", "rgb"] = "state"
     image_size: int = 64
+    suite: str = "id"
 
     def __post_init__(self) -> None:
-        from vlafail_rl.envs.registry import get_task
+        from vlafail_rl.envs.registry import get_suite, get_task
 
         get_task(self.task)  # a clear error naming the valid tasks
         if self.num < 1:
@@ -89,6 +94,7 @@ class DemoConfig:
         if self.obs_mode not in OBS_MODES:
             raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
         _check_image_size(self.image_size)
+        get_suite(self.task, self.suite, self.obs_mode)  # naming the valid suites
 
     @property
     def stored_image_size(self) -> int:

@@ -154,8 +154,8 @@ class _DemoMaker:
 
         register_tasks()
         self.spec: TaskSpec = get_task(task)
-        # Physical suites only: sensing/actuation noise lives in ManiSkillEnv, not the task.
-        task_kwargs = dict(get_suite(task, suite).task_kwargs)
+        # The suite's scene (sensing/actuation noise lives in ManiSkillEnv, not the task).
+        task_kwargs = dict(get_suite(task, suite, obs_mode).task_kwargs)
         self.control_mode = control_mode or self.spec.control_mode
         self.horizon = int(horizon or self.spec.episode_length)
         common = dict(
@@ -268,11 +268,12 @@ def _init_worker(
     horizon: int | None,
     obs_mode: str,
     image_size: int,
+    suite: str = "id",
 ) -> None:
     global _WORKER
     torch.set_num_threads(1)
     _exit_with_parent()
-    _WORKER = _DemoMaker(task, control_mode, horizon, "id", obs_mode, image_size)
+    _WORKER = _DemoMaker(task, control_mode, horizon, suite, obs_mode, image_size)
 
 
 def _exit_with_parent(poll_seconds: float = 1.0) -> None:
@@ -359,6 +360,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
         "horizon": str(horizon),
         "obs_mode": cfg.obs_mode,
         "image_size": str(image_size),
+        "suite": cfg.suite,
     }
     _check_same_config(out, meta)
     ok, failed = _done_seeds(out)
@@ -389,7 +391,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
 
     if have < cfg.num:
         if cfg.workers == 1:
-            maker = _DemoMaker(spec, control_mode, horizon, "id", cfg.obs_mode, image_size)
+            maker = _DemoMaker(spec, control_mode, horizon, cfg.suite, cfg.obs_mode, image_size)
             for seed in seeds:
                 record(maker.make(seed))
                 if have >= cfg.num:
@@ -397,7 +399,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
         else:
             _run_parallel(
                 cfg,
-                (spec, control_mode, horizon, cfg.obs_mode, image_size),
+                (spec, control_mode, horizon, cfg.obs_mode, image_size, cfg.suite),
                 seeds,
                 record,
                 lambda: have,
@@ -413,7 +415,7 @@ def _generate_demos(cfg: DemoConfig, progress: bool) -> Path:
 
 def _run_parallel(
     cfg: DemoConfig,
-    worker_args: tuple[Any, str | None, int, str, int],
+    worker_args: tuple[Any, str | None, int, str, int, str],
     seeds: Iterable[int],
     record: Callable[[dict[str, Any]], None],
     have: Callable[[], int],
@@ -444,7 +446,8 @@ def _run_parallel(
                 return
 
 
-_META_DEFAULTS = {"obs_mode": "state", "image_size": "0"}  # episodes written before RGB demos
+# what episodes written before these fields were recorded hold
+_META_DEFAULTS = {"obs_mode": "state", "image_size": "0", "suite": "id"}
 
 
 def _episode_meta(path: Path) -> dict[str, str]:
@@ -485,7 +488,7 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         episodes.append(load_file(str(p)))
         meta = _episode_meta(p)
         first = first or meta
-        for key in ("task", "control_mode", "horizon", "obs_mode", "image_size"):
+        for key in ("task", "suite", "control_mode", "horizon", "obs_mode", "image_size"):
             if meta.get(key) != first.get(key):
                 raise ValueError(
                     f"{p} has {key}={meta.get(key)!r} but {paths[0]} has {first.get(key)!r}: "
@@ -521,7 +524,7 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         "format": DATASET_FORMAT,
         "version": DATASET_VERSION,
         "task": meta["task"],
-        "suite": "id",
+        "suite": meta["suite"],
         "control_mode": meta["control_mode"],
         "obs_mode": meta["obs_mode"],
         "image_size": int(meta["image_size"]),

@@ -49,6 +49,7 @@ __all__ = [
     "TaskSpec",
     "get_suite",
     "get_task",
+    "image_camera",
     "list_suites",
     "register_suite",
     "register_task",
@@ -429,6 +430,19 @@ def get_suite(task: str | TaskSpec, suite: str | SuiteSpec, obs_mode: str = "sta
         verb = "for" if known is None else "does not apply to"
         raise ValueError(f"{what} {suite!r} {verb} task {task!r}; valid suites: {', '.join(valid)}")
     return SUITES[suite]
+
+
+def image_camera(task: str | TaskSpec) -> list | None:
+    """The in-distribution camera view of ``task``'s image observations, ``[eye, target,
+    fov]`` (lists and radians, JSON-ready), or None where the task keeps ManiSkill's camera
+    (tasks added with :func:`register_task` do)."""
+    spec = get_task(task)
+    if spec.class_name is None:
+        return None
+    from vlafail_rl.envs.tasks import tabletop
+
+    view = getattr(tabletop, spec.class_name).image_camera
+    return None if view is None else [list(view[0]), list(view[1]), float(view[2])]
 
 
 def register_tasks() -> None:

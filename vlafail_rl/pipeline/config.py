@@ -63,6 +63,8 @@ class TrainSettings:
     eval_episodes: int = 20
     """Rollouts of the trainer's final ID-success evaluation."""
     arch: PolicyArch = field(default_factory=PolicyArch)
+    encoder_steps: int = 1500
+    """Image policies: steps of the encoder stage before the policy's (TrainConfig)."""
 
     def __post_init__(self) -> None:
         _positive(
@@ -70,6 +72,8 @@ class TrainSettings:
         )
         if not self.lr > 0:
             raise ValueError(f"train.lr must be positive, got {self.lr!r}")
+        if self.encoder_steps < 0:
+            raise ValueError(f"train.encoder_steps must be >= 0, got {self.encoder_steps!r}")
 
 
 @dataclass

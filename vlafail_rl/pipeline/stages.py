@@ -45,6 +45,7 @@ def _suite_seed(base: int, suite: str) -> int:
 
 def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str, Any]:
     from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
+    from vlafail_rl.envs.registry import image_camera
 
     if cfg.demo_root is not None:
         path = Path(cfg.demo_root) / task
@@ -66,9 +67,15 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> dict[str,
         here = {"path": str(path.resolve())}
         return {**cache.run("demos", inputs, lambda d: {**here, **inputs}), **here}
 
-    # rgb demos also record the object's position (a training target of the image encoder)
+    # rgb demos also record the object's position (a training target of the image encoder),
+    # seen through the task's camera
     images = (
-        {"obs_mode": "rgb", "image_size": cfg.image_size, "object_pos": True}
+        {
+            "obs_mode": "rgb",
+            "image_size": cfg.image_size,
+            "object_pos": True,
+            "camera": image_camera(task),
+        }
         if cfg.obs_mode == "rgb"
         else {}
     )
@@ -143,6 +150,8 @@ def _train_stage(
         "eval_episodes": cfg.train.eval_episodes,
         "seed": cfg.seed,
     }
+    if cfg.obs_mode == "rgb":  # state policies have no encoder stage (their keys stay)
+        inputs["encoder_steps"] = cfg.train.encoder_steps
 
     def make(d: Path) -> dict[str, Any]:
         from vlafail_rl.report.dashboard import run_labels
@@ -157,6 +166,7 @@ def _train_stage(
                 batch_size=cfg.train.batch_size,
                 lr=cfg.train.lr,
                 arch=cfg.train.arch,
+                encoder_steps=cfg.train.encoder_steps,
                 eval_episodes=cfg.train.eval_episodes,
                 seed=cfg.seed,
                 wandb=cfg.wandb_mode != "disabled",

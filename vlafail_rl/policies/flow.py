@@ -277,16 +277,32 @@ class ChunkedFlowPolicy(nn.Module):
         self._queue: list[torch.Tensor] = []
 
     # ------------------------------------------------------------------------- internals
-    def _context(self, obs: torch.Tensor, pixels: torch.Tensor | None) -> torch.Tensor:
+    def _context(
+        self,
+        obs: torch.Tensor,
+        pixels: torch.Tensor | None,
+        image_tokens: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Context tokens of observations; an image policy encodes ``pixels``, unless their
+        ``image_tokens`` ``[B, 1, F]`` (the encoder's output) are given."""
         c = self.config
         tokens = self.obs_encoder(self.normalizer.normalize_obs(obs)).reshape(
             -1, c.obs_tokens, c.width
         )
         if self.image_encoder is not None:
-            if pixels is None:
-                raise ValueError("this policy was built for RGB observations: pass pixels")
-            tokens = torch.cat([tokens, self.image_encoder(pixels)], dim=1)
+            if image_tokens is None:
+                if pixels is None:
+                    raise ValueError("this policy was built for RGB observations: pass pixels")
+                image_tokens = self.image_encoder(pixels)
+            tokens = torch.cat([tokens, image_tokens], dim=1)
         return tokens
+
+    def object_loss(self, image_tokens: torch.Tensor, object_pos: torch.Tensor) -> torch.Tensor:
+        """Mean squared error (in decimetres) of the object position the ``object_head`` reads
+        from ``image_tokens`` ``[B, F]``, against ``object_pos`` ``[B, 3]`` (metres)."""
+        if self.object_head is None:
+            raise ValueError("this policy has no object head (FlowPolicyConfig.object_head)")
+        return (self.object_head(image_tokens) - 10.0 * object_pos).square().mean()
 
     def _features(self, ctx: torch.Tensor, a_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         """Last-layer features ``[B, H, F]`` of normalised noisy actions at flow times ``t``."""
@@ -328,9 +344,11 @@ class ChunkedFlowPolicy(nn.Module):
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         """Training loss of a batch ``{"obs": [B, O], "action": [B, H, D]}`` (raw units).
 
+        Image policies also read ``batch["pixels"]``, or the encoder's output for them,
+        ``batch["image_tokens"]`` ``[B, 1, F]`` (what training with a frozen encoder passes).
         The flow-matching loss, plus, with an ``object_head`` and ``batch["object_pos"]``
-        ``[B, 3]`` (metres), the mean squared error of the object position predicted from the
-        image token, in decimetres (logged as ``object_loss``).
+        ``[B, 3]`` (metres), :meth:`object_loss` of the image token (logged as
+        ``object_loss``).
         """
         obs, chunk = batch["obs"], batch["action"]
         self._check_obs(obs)
@@ -339,14 +357,14 @@ class ChunkedFlowPolicy(nn.Module):
         t = self._sample_time(a1.shape[0], a1.device)
         tt = t[:, None, None]
         a_t = (1 - tt) * a0 + tt * a1
-        ctx = self._context(obs, batch.get("pixels"))
+        ctx = self._context(obs, batch.get("pixels"), batch.get("image_tokens"))
         v = self.velocity(ctx, a_t, t)
         flow = (v - (a1 - a0)).square().mean()
         logs = {"loss": float(flow.detach())}
         if self.object_head is None or "object_pos" not in batch:
             return flow, logs
-        predicted = self.object_head(ctx[:, -1])  # the image token is the last context token
-        object_loss = (predicted - 10.0 * batch["object_pos"]).square().mean()
+        # the image token is the last context token
+        object_loss = self.object_loss(ctx[:, -1], batch["object_pos"])
         logs["object_loss"] = float(object_loss.detach())
         return flow + object_loss, logs
 

@@ -74,6 +74,13 @@ class TrainConfig:
     wandb_tags: tuple[str, ...] = ()
     """W&B run tags."""
     arch: PolicyArch = field(default_factory=PolicyArch)
+    encoder_steps: int = 1500
+    """Image policies with an object head, trained from scratch: first train the image
+    encoder and object head alone, on the demos' object positions, for this many steps; then
+    train the policy with them frozen (0: train everything together from the start, which on
+    PickCube learns the arm's position instead of the cube's; docs/envs.md)."""
+    encoder_lr: float = 1e-3
+    """Learning rate of the encoder stage (constant)."""
     threads: int = 0
     """torch threads (0: leave torch's default)."""
 
@@ -81,6 +88,10 @@ class TrainConfig:
         for name in ("steps", "batch_size", "log_every", "eval_episodes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.encoder_steps < 0:
+            raise ValueError(f"encoder_steps must be >= 0, got {self.encoder_steps}")
+        if not self.encoder_lr > 0:
+            raise ValueError(f"encoder_lr must be > 0, got {self.encoder_lr}")
         if not 0 <= self.weight_ema < 1:
             raise ValueError(f"weight_ema must lie in [0, 1), got {self.weight_ema}")
         if self.wandb_mode not in ("offline", "online", "disabled"):

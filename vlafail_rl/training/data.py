@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDict
 
@@ -16,7 +18,8 @@ class ChunkWindows:
     When the dataset holds camera images (``pixels`` ``[N, T, S, S, 3]`` uint8, from RGB demos),
     every sample also carries ``pixels[t]`` (kept uint8; the policy's encoder scales them),
     and, where the dataset records it, the manipulated object's position ``object_pos[t]``
-    (a training-only target for the image encoder).
+    (a training-only target for the image encoder). After :meth:`cache_image_tokens`,
+    samples carry the (frozen) encoder's ``image_tokens[t]`` instead of the images.
 
     Args:
         data: a demo dataset (batch ``[N]``; ``obs`` ``[N, T, O]``, ``action`` ``[N, T, D]``,
@@ -66,6 +69,26 @@ class ChunkWindows:
                     f"expected object_pos [N, T, 3] with N, T = {n}, {t}, got {tuple(pos.shape)}"
                 )
             self.object_pos = pos.reshape(n * t, 3)
+        self.image_tokens: torch.Tensor | None = None
+        self.frames_per_demo = t
+
+    def cache_image_tokens(
+        self, encode: Callable[[torch.Tensor], torch.Tensor], block: int = 512
+    ) -> None:
+        """Encodes every sample's image once, ``block`` images at a time, without gradients;
+        from then on :meth:`batch` yields ``image_tokens`` in place of ``pixels``.
+
+        For training with a frozen image encoder: the tokens are what the encoder would give
+        for each batch, computed once instead of at every step.
+        """
+        if self.pixels is None:
+            raise ValueError("these windows hold no images to encode")
+        if block < 1:
+            raise ValueError(f"block must be >= 1, got {block}")
+        with torch.no_grad():
+            self.image_tokens = torch.cat(
+                [encode(self.pixels[i : i + block]) for i in range(0, len(self), block)]
+            )
 
     @property
     def image_size(self) -> int:
@@ -77,7 +100,9 @@ class ChunkWindows:
 
     def batch(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
         out = {"obs": self.obs[index], "action": self.chunks[index]}
-        if self.pixels is not None:
+        if self.image_tokens is not None:
+            out["image_tokens"] = self.image_tokens[index]
+        elif self.pixels is not None:
             out["pixels"] = self.pixels[index]
         if self.object_pos is not None:
             out["object_pos"] = self.object_pos[index]

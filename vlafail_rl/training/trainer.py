@@ -3,7 +3,10 @@ ChunkedFlowPolicy on demos.
 
 The dataset decides the observation mode: state demos give a state policy; RGB demos (with
 ``pixels``) give a policy with an image encoder of the dataset's ``image_size``, trained on the
-stored images and evaluated in ``ManiSkillEnv(obs_mode="rgb")``.
+stored images and evaluated in ``ManiSkillEnv(obs_mode="rgb")``. Trained from scratch, an image
+policy with an object head goes through two stages: the encoder stage fits the image encoder
+and object head alone to the demos' object positions (``encoder_steps``), then they are frozen
+and the rest of the policy trains on each image's token, computed once.
 
 AdamW with linear warm-up and cosine decay, gradient clipping, an exponential moving average
 (EMA) of the weights (the EMA weights are what is evaluated and saved), seeding, periodic
@@ -26,6 +29,7 @@ from typing import Any
 import torch
 
 from vlafail_rl._io import OutputLock, atomic_write_text
+from vlafail_rl._numerics import flush_denormals
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.policies import (
@@ -163,12 +167,66 @@ def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
     return ChunkedFlowPolicy(config, normalizer)
 
 
+def _train_encoder(
+    policy: ChunkedFlowPolicy,
+    windows: ChunkWindows,
+    cfg: TrainConfig,
+    gen: torch.Generator,
+    loggers: list[Any],
+    progress: bool,
+) -> dict[str, float]:
+    """The encoder stage of an image policy: its image encoder and object head trained alone
+    to read the demos' object positions from their images, then frozen, and every window's
+    image token computed once for the policy stage.
+
+    Returns the stage's seconds and the frozen head's mean error (x and y, cm) at the first
+    frame of each demo, where the arm is at rest and only the object says where it is (on the
+    training images: whether the encoder fits them at all).
+    """
+    assert windows.pixels is not None and windows.object_pos is not None
+    encoder, head = policy.image_encoder, policy.object_head
+    assert encoder is not None and head is not None
+    params = [*encoder.parameters(), *head.parameters()]
+    opt = torch.optim.AdamW(params, lr=cfg.encoder_lr, weight_decay=cfg.weight_decay)
+    start = time.perf_counter()
+    bar = progress_bar(
+        range(cfg.encoder_steps), desc=f"encoder {cfg.task}", unit="step", enabled=progress
+    )
+    for step in bar:
+        idx = torch.randint(len(windows), (cfg.batch_size,), generator=gen)
+        loss = policy.object_loss(encoder(windows.pixels[idx])[:, 0], windows.object_pos[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+        opt.step()
+        if step % cfg.log_every == 0 or step == cfg.encoder_steps - 1:
+            bar.set_postfix(object_loss=f"{float(loss.detach()):.4f}")
+            _log(loggers, {"encoder/object_loss": float(loss.detach())}, step)
+    bar.close()
+    encoder.requires_grad_(False)
+    head.requires_grad_(False)
+    windows.cache_image_tokens(encoder)
+    assert windows.image_tokens is not None
+    first = torch.arange(0, len(windows), windows.frames_per_demo)
+    with torch.no_grad():
+        predicted = head(windows.image_tokens[first, 0]) / 10.0
+    error = (predicted - windows.object_pos[first])[:, :2].abs().mean() * 100.0
+    seconds = time.perf_counter() - start
+    logger.info(
+        "encoder stage: %d steps in %.0f s; first-frame object error %.2f cm",
+        cfg.encoder_steps,
+        seconds,
+        float(error),
+    )
+    return {"encoder_seconds": seconds, "encoder_first_frame_error_cm": float(error)}
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Trains, evaluates and saves; returns a summary (checkpoint path, fingerprint, metrics).
 
     ``cfg.out`` is locked for the whole run (one writer per folder).
     """
-    with OutputLock(cfg.out, f"vlafail train {cfg.task}"):
+    with OutputLock(cfg.out, f"vlafail train {cfg.task}"), flush_denormals():
         return _train(cfg, progress)
 
 
@@ -181,12 +239,22 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         raise ValueError(f"{cfg.data} holds {doc['task']} demos, not {cfg.task}")
     policy = _build_policy(cfg, data, doc)
     windows = ChunkWindows(data, policy.config.chunk_length)
-    ema = copy.deepcopy(policy).eval() if cfg.weight_ema else policy
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     gen = torch.Generator().manual_seed(cfg.seed)
     cfg.out.mkdir(parents=True, exist_ok=True)
     loggers = _make_loggers(cfg)
     start = time.perf_counter()
+    # image policies from scratch: the encoder learns where the object is first, then is
+    # frozen (trained together, it learns the arm's position instead; docs/envs.md)
+    encoder_stage = bool(
+        cfg.encoder_steps and cfg.init_from is None and policy.object_head is not None
+    )
+    encoder: dict[str, float] = {}
+    if encoder_stage:
+        encoder = _train_encoder(policy, windows, cfg, gen, loggers, progress)
+    offset = cfg.encoder_steps if encoder_stage else 0  # logged steps keep increasing
+    ema = copy.deepcopy(policy).eval() if cfg.weight_ema else policy
+    trained = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trained, lr=cfg.lr, weight_decay=cfg.weight_decay)
     history: list[dict[str, float]] = []
     bar = progress_bar(range(cfg.steps), desc=f"train {cfg.task}", unit="step", enabled=progress)
     running = None
@@ -197,7 +265,7 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         loss, logs = policy(windows.batch(idx))
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(policy.parameters(), cfg.grad_clip)
+        grad_norm = torch.nn.utils.clip_grad_norm_(trained, cfg.grad_clip)
         opt.step()
         if cfg.weight_ema:
             with torch.no_grad():
@@ -212,21 +280,23 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
                 "train/grad_norm": float(grad_norm),
                 "train/lr": _lr_at(step, cfg),
             }
-            _log(loggers, values, step)
+            _log(loggers, values, offset + step)
             history.append({"step": step, **values})
         if cfg.eval_every and (step + 1) % cfg.eval_every == 0 and step + 1 < cfg.steps:
             rate = evaluate_success(ema, cfg.task, episodes=cfg.eval_episodes).rate
-            _log(loggers, {"eval/id_success": rate}, step)
+            _log(loggers, {"eval/id_success": rate}, offset + step)
             logger.info("step %d: ID success %.2f", step + 1, rate)
     bar.close()
     train_seconds = time.perf_counter() - start
     final = evaluate_success(ema, cfg.task, episodes=cfg.eval_episodes, progress=progress)
-    _log(loggers, {"eval/id_success": final.rate}, cfg.steps)
+    _log(loggers, {"eval/id_success": final.rate}, offset + cfg.steps)
     meta = {
         "task": cfg.task,
         "data": str(cfg.data),
         "train_steps": cfg.steps,
         "train_seconds": train_seconds,
+        "encoder_steps": offset,
+        **encoder,
         "id_success": final.rate,
         "eval_episodes": final.episodes,
         "init_from": None if cfg.init_from is None else str(cfg.init_from),

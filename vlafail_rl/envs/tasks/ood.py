@@ -2,7 +2,9 @@
 
 Each vlafail task subclasses a ManiSkill3 task and mixes in :class:`OODMixin`, which adds the
 physical perturbation families as constructor options (all off by default, so the default
-construction *is* the in-distribution task, bit for bit):
+construction *is* the in-distribution task, bit for bit; a task may only set its own
+``image_camera``, the view image policies are trained and tested with, which nothing in
+state observations or physics reads):
 
 - **layout** (``layout_scale > 1``): the manipulated objects spawn *outside* the training
   region: their spawn point is resampled in the ring between the task's spawn rectangle and
@@ -46,6 +48,7 @@ import numpy as np
 import sapien
 import torch
 from mani_skill.sensors.camera import parse_camera_configs
+from mani_skill.utils import sapien_utils
 from mani_skill.utils.building import actors
 from mani_skill.utils.structs.pose import Pose
 
@@ -125,6 +128,11 @@ class OODMixin:
     supports_object_scale: ClassVar[bool] = False
     # the camera the camera options move (the one ManiSkillEnv reads as ``pixels``)
     ood_camera: ClassVar[str] = "base_camera"
+    # its in-distribution view, (eye, look-at target, vertical field of view in radians);
+    # None keeps ManiSkill's pose and field of view
+    image_camera: ClassVar[
+        tuple[tuple[float, float, float], tuple[float, float, float], float] | None
+    ] = None
 
     def __init__(
         self,
@@ -207,10 +215,12 @@ class OODMixin:
     # ------------------------------------------------------------------------------ cameras
     @property
     def _default_sensor_configs(self) -> Any:
-        """The task's sensor configs, with the ``ood_camera`` moved by the camera options."""
+        """The task's sensor configs, with the ``ood_camera`` set to the task's
+        ``image_camera`` view (if any), then moved by the camera options."""
         configs = super()._default_sensor_configs
         shift, orbit = self.ood_options["camera_shift"], self.ood_options["camera_orbit_deg"]
-        if shift is None and orbit is None:
+        view = self.image_camera
+        if view is None and shift is None and orbit is None:
             return configs
         configs = parse_camera_configs(configs)
         if self.ood_camera not in configs:
@@ -221,9 +231,16 @@ class OODMixin:
         camera = configs[self.ood_camera]
         if camera.mount is not None:
             raise ValueError(f"camera {self.ood_camera!r} is mounted; only fixed ones move")
-        configs[self.ood_camera] = dataclasses.replace(
-            camera, pose=moved_camera_pose(camera.pose, shift or (0, 0, 0), orbit or (0, 0))
-        )
+        if view is not None:
+            eye, target, fov = view
+            camera = dataclasses.replace(
+                camera, pose=sapien_utils.look_at(eye=eye, target=target), fov=fov
+            )
+        if shift is not None or orbit is not None:
+            camera = dataclasses.replace(
+                camera, pose=moved_camera_pose(camera.pose, shift or (0, 0, 0), orbit or (0, 0))
+            )
+        configs[self.ood_camera] = camera
         return list(configs.values())
 
     # ------------------------------------------------------------------------------ loading

@@ -19,6 +19,12 @@ from mani_skill.envs.tasks.tabletop.stack_cube import StackCubeEnv
 
 from vlafail_rl.envs.tasks.ood import OODMixin
 
+# ManiSkill's base_camera position for these tasks, narrowed from 90 deg to 0.8 rad (46 deg)
+# and aimed at the tabletop workspace: at 64 x 64 a 4 cm cube covers about 5 x 5 pixels
+# instead of 2 x 2, and an image encoder reads its position from a held-out first frame to
+# about 1 cm instead of 3 (docs/envs.md, "The task camera of image policies").
+WORKSPACE_CAMERA = ((0.3, 0.0, 0.6), (-0.03, 0.0, 0.06), 0.8)
+
 __all__ = [
     "VLAFailLiftPegUpright",
     "VLAFailPegInsertionSide",
@@ -45,6 +51,7 @@ class VLAFailPickCube(OODMixin, PickCubeEnv):
     """
 
     supports_object_scale = True
+    image_camera = WORKSPACE_CAMERA
 
     def _ood_before_load(self) -> None:
         # PickCubeEnv.__init__ resets these from its config; apply our scale right before use.
@@ -113,6 +120,8 @@ class VLAFailPushCube(_CubeGoalTask, PushCubeEnv):
     **Success Conditions:**
     - the cube's xy is within the goal radius (0.1 m) and it stays on the table.
     """
+
+    image_camera = WORKSPACE_CAMERA
 
 
 class VLAFailPullCube(_CubeGoalTask, PullCubeEnv):
