@@ -185,6 +185,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     setup_logging(verbose=debug, quiet=quiet)
     set_progress_mode("off" if quiet else "bar" if bars else "auto")
+    # before any work: the threads torch starts from here on inherit it (vlafail_rl._numerics)
+    from vlafail_rl._numerics import flush_denormals_in_process
+
+    flush_denormals_in_process()
     try:
         _RUNNERS[type(cmd)](cmd)
     except _USER_ERRORS as err:
