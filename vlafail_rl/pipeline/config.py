@@ -294,6 +294,8 @@ PRESET_DESCRIPTIONS = {
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
     "full": "the six-task benchmark of docs/results.md (3 seeds)",
+    "rgb": "the image benchmark: PickCube and PushCube with image policies, every suite "
+    "(physical and image-only), 3 seeds; hours on 2 cores",
 }
 
 PRESETS: dict[str, PipelineConfig] = {
@@ -320,6 +322,19 @@ PRESETS: dict[str, PipelineConfig] = {
             workers=2,
             suites=("id", "layout", "heavy", "recolor", "dim", "camera-orbit", "table-color"),
         ),
+        calibration=CalibrationSettings(sizes=(20,)),
+    ),
+    # The image benchmark: rgb-quick's demos and training (so its PickCube stages are
+    # reusable) on PickCube and the contact-rich PushCube, every suite of each task with
+    # images, 3 seeds. 60 calibration rollouts: the calibration set is their successes.
+    "rgb": PipelineConfig(
+        tasks=("PickCube", "PushCube"),
+        run_dir=Path("runs/pipeline/rgb"),
+        obs_mode="rgb",
+        seeds=3,
+        demos=DemoSettings(num=100, workers=2),
+        train=TrainSettings(steps=2500, eval_episodes=10),
+        collect=CollectSettings(calibration_rollouts=60, test_episodes=10, workers=2),
         calibration=CalibrationSettings(sizes=(20,)),
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.
