@@ -35,6 +35,7 @@ def flush_denormals() -> Iterator[bool]:
         True
     """
     before = _flushing()
+    _cache_float_limits()
     supported = torch.set_flush_denormal(True)
     try:
         yield supported
@@ -55,4 +56,14 @@ def flush_denormals_in_process() -> bool:
     Returns:
         Whether this CPU supports flushing.
     """
+    _cache_float_limits()
     return torch.set_flush_denormal(True)
+
+
+def _cache_float_limits() -> None:
+    """Has numpy compute its float limits now: computed while flushing, they make it warn
+    that the smallest subnormal is zero."""
+    import numpy as np
+
+    for dtype in (np.float16, np.float32, np.float64):
+        np.finfo(dtype)
