@@ -103,6 +103,19 @@ def test_rgb_collection_scores_online_what_offline_replay_gives(rgb_ckpt, tmp_pa
     assert n == 2 and load_rollouts(tmp_path / "r")[0].steps["stac"].shape[0] == 12
 
 
+def test_an_image_only_suite_collects_with_an_image_policy(rgb_ckpt, tmp_path):
+    path, stats_path = rgb_ckpt
+    base = CollectConfig(ckpt=path, stats=stats_path, episodes=1, out=tmp_path / "id")
+    collect_rollouts(base, progress=False)
+    collect_rollouts(replace(base, suite="dim", out=tmp_path / "dim"), progress=False)
+    (plain,), (dim,) = load_rollouts(tmp_path / "id"), load_rollouts(tmp_path / "dim")
+    assert dim.meta["suite"] == "dim" and plain.meta["seed"] == dim.meta["seed"]
+    # the same scene (same seed and state) under 35% light: a darker first image
+    torch.testing.assert_close(dim.steps["observation"][0], plain.steps["observation"][0])
+    first = (dim.steps["pixels"][0].float().mean(), plain.steps["pixels"][0].float().mean())
+    assert first[0] < 0.8 * first[1], first
+
+
 def test_mode_and_image_size_mismatches_fail_naming_both(rgb_ckpt, ckpt, tmp_path):
     rgb, stats = rgb_ckpt
     out = tmp_path / "r"

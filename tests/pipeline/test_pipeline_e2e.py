@@ -278,6 +278,11 @@ def test_copied_run_folder_recomputes_nothing_and_reads_only_the_copy(first, tmp
     cfg, _ = first
     doc = json.loads((cfg.run_dir / "PushCube" / "train" / "stage.json").read_text())
     assert doc["result"]["checkpoint"] == "train/checkpoint"  # stored relative
+    # a state policy's key has no image-only settings: state runs cached before they existed
+    # stay cached
+    assert "encoder_steps" not in doc["inputs"]
+    demos = json.loads((cfg.run_dir / "PushCube" / "demos" / "stage.json").read_text())
+    assert "camera" not in demos["inputs"]
     copy = tmp_path / "copied-run"
     shutil.copytree(cfg.run_dir, copy)
     again = run_pipeline(replace(cfg, run_dir=copy))

@@ -6,11 +6,14 @@ on episodes whose images replay as tests/data/test_rollouts_rgb.py checks."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
 from vlafail_rl.data.rollouts import load_rollouts
 from vlafail_rl.detectors import LLMDStatistics
+from vlafail_rl.envs.registry import image_camera
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
 from vlafail_rl.pipeline.config import (
     BaselineSettings,
@@ -32,7 +35,11 @@ def test_rgb_pipeline_runs_on_images_up_to_calibration(tmp_path):
         image_size=32,
         demos=DemoSettings(num=2),
         train=TrainSettings(
-            steps=20, batch_size=16, eval_episodes=1, arch=PolicyArch(width=32, depth=1)
+            steps=20,
+            batch_size=16,
+            eval_episodes=1,
+            arch=PolicyArch(width=32, depth=1),
+            encoder_steps=10,
         ),
         collect=CollectSettings(calibration_rollouts=2, test_episodes=1, suites=("id", "dim")),
         calibration=CalibrationSettings(cp_alpha=0.5, sizes=(2,)),
@@ -44,6 +51,13 @@ def test_rgb_pipeline_runs_on_images_up_to_calibration(tmp_path):
     with pytest.raises(RuntimeError, match="0 successful calibration rollouts"):
         run_pipeline(cfg)
     task = cfg.run_dir / "PickCube"
+    # the image settings are in the keys: the encoder stage's steps and the task's camera
+    train = json.loads((task / "train" / "stage.json").read_text())
+    assert train["inputs"]["encoder_steps"] == 10
+    summary = json.loads((task / "train" / "summary.json").read_text())
+    assert summary["encoder_steps"] == 10 and summary["encoder_first_frame_error_cm"] > 0
+    demos = json.loads((task / "demos" / "stage.json").read_text())
+    assert demos["inputs"]["camera"] == image_camera("PickCube") is not None
     stats = LLMDStatistics.load(task / "llmd-seed0" / "llmd_stats.safetensors")
     assert stats.num_samples == 2 * 96  # every step of both demos, images included
     episodes = load_rollouts(task / "rollouts-calibration")

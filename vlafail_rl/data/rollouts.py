@@ -378,7 +378,7 @@ def _collect(
     seed_to_index = {episode_seed(cfg.seed, i): i for i in slots}
     env_cfg: dict[str, Any] = {
         "task": get_task(store_meta["task"]),
-        "suite": get_suite(store_meta["task"], cfg.suite),
+        "suite": get_suite(store_meta["task"], cfg.suite, store_meta["obs_mode"]),
         "H": c.chunk_length,
         "R": executed_for(cfg, c),
         "stats": stats,
