@@ -289,7 +289,7 @@ class PipelineConfig:
 
 PRESET_DESCRIPTIONS = {
     "rgb-quick": "image observations: PickCube with an image policy, the physical suites and "
-    "the image-only ones (recolor, dim, camera, table colour); tens of minutes on 2 cores",
+    "the image-only ones (recolor, dim, camera, table colour); about 50 minutes on 2 cores",
     "quick": "what 'make demo' runs: PickCube end to end in minutes on a 2-core machine",
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
