@@ -20,7 +20,18 @@ PickCube demos; about 3 minutes idle).
 Measured on 2 CPU cores shared with other jobs, torch 2.13.0+cpu (results below: read the
 ratios). Command: ``.venv/bin/python -m benchmarks.bench_denormals``.
 
-RESULTS_PENDING
+Run of 2026-12-15 09:04 UTC, load (1-minute ``uptime``) 2.7 to 3.0 (a collection pipeline
+shared the cores), on the ``rgb-quick`` run's 100 PickCube demos (workspace camera):
+
+==========================================  =========  ===========  ======
+part                                        flushed    not flushed  ratio
+==========================================  =========  ===========  ======
+encoder-stage training step (batch 128)     234 ms     1251 ms      5.35x
+policy query (chunk + features, one image)  18.5 ms    20.3 ms      1.10x
+==========================================  =========  ===========  ======
+
+300 warm-up steps took 88 s. Training is where denormals cost; acting barely, so collection
+workers are left as they are.
 """
 
 from __future__ import annotations
