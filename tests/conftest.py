@@ -10,6 +10,14 @@ from vlafail_rl.detectors import LLMDStatistics
 from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 
 
+@pytest.fixture(autouse=True)
+def _denormals_as_torch_leaves_them():
+    """Tests that call the ``vlafail`` entry point in-process have it flush denormals for the
+    whole process (as a command should); later tests start from torch's default again."""
+    yield
+    torch.set_flush_denormal(False)
+
+
 def pytest_collection_modifyitems(config, items):
     if torch.cuda.is_available():
         return

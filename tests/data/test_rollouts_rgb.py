@@ -67,6 +67,13 @@ def test_rgb_collection_scores_online_what_offline_replay_gives(rgb_ckpt, tmp_pa
     base = CollectConfig(ckpt=path, stats=stats_path, episodes=1, out=tmp_path / "calib")
     collect_rollouts(base, progress=False)
     first = load_rollouts(tmp_path / "calib")
+    # an image-only suite collects too: the same scene (same seed and state) under 35% light
+    collect_rollouts(replace(base, suite="dim", out=tmp_path / "dim"), progress=False)
+    (dim,) = load_rollouts(tmp_path / "dim")
+    assert dim.meta["suite"] == "dim" and dim.meta["seed"] == first[0].meta["seed"]
+    torch.testing.assert_close(dim.steps["observation"][0], first[0].steps["observation"][0])
+    dark, lit = (e.steps["pixels"][0].float().mean() for e in (dim, first[0]))
+    assert dark < 0.8 * lit, (dark, lit)
     # Thresholds from these episodes' scores (the untrained policy never succeeds, so the
     # success filter of calibrate_rollouts is skipped here: the alarm rule is what is tested)
     ts = calibrate(
@@ -101,19 +108,6 @@ def test_rgb_collection_scores_online_what_offline_replay_gives(rgb_ckpt, tmp_pa
     # the replayed baselines read the stored images
     n = score_rollouts(tmp_path / "r", path, ("stac",), samples=4)
     assert n == 2 and load_rollouts(tmp_path / "r")[0].steps["stac"].shape[0] == 12
-
-
-def test_an_image_only_suite_collects_with_an_image_policy(rgb_ckpt, tmp_path):
-    path, stats_path = rgb_ckpt
-    base = CollectConfig(ckpt=path, stats=stats_path, episodes=1, out=tmp_path / "id")
-    collect_rollouts(base, progress=False)
-    collect_rollouts(replace(base, suite="dim", out=tmp_path / "dim"), progress=False)
-    (plain,), (dim,) = load_rollouts(tmp_path / "id"), load_rollouts(tmp_path / "dim")
-    assert dim.meta["suite"] == "dim" and plain.meta["seed"] == dim.meta["seed"]
-    # the same scene (same seed and state) under 35% light: a darker first image
-    torch.testing.assert_close(dim.steps["observation"][0], plain.steps["observation"][0])
-    first = (dim.steps["pixels"][0].float().mean(), plain.steps["pixels"][0].float().mean())
-    assert first[0] < 0.8 * first[1], first
 
 
 def test_mode_and_image_size_mismatches_fail_naming_both(rgb_ckpt, ckpt, tmp_path):
