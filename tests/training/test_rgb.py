@@ -133,12 +133,12 @@ def rgb_env():
     env.close()
 
 
-@pytest.fixture(scope="module")
-def rgb_trained(rgb_demos, tmp_path_factory):
-    cfg = TrainConfig(
+def tiny_rgb_config(data, out, **overrides) -> TrainConfig:
+    """A width-32 image policy trained for a few dozen steps, one evaluation rollout."""
+    settings = dict(
         task="PickCube",
-        data=rgb_demos,
-        out=tmp_path_factory.mktemp("rgb_run"),
+        data=data,
+        out=out,
         steps=40,
         batch_size=32,
         lr=2e-3,
@@ -148,9 +148,14 @@ def rgb_trained(rgb_demos, tmp_path_factory):
         eval_episodes=1,
         wandb=False,
         arch=PolicyArch(width=32, depth=1, heads=2, flow_steps=4),
-        encoder_steps=30,
-        encoder_lr=3e-3,
     )
+    return TrainConfig(**{**settings, **overrides})
+
+
+@pytest.fixture(scope="module")
+def rgb_trained(rgb_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rgb_run")
+    cfg = tiny_rgb_config(rgb_demos, out, encoder_steps=30, encoder_lr=3e-3)
     return train(cfg, progress=False), cfg
 
 
@@ -216,21 +221,7 @@ def _logged_losses(out, name: str = "loss", stage: str = "train") -> list[float]
 
 @pytest.mark.slow
 def test_without_the_encoder_stage_the_encoder_trains_with_the_policy(rgb_demos, tmp_path):
-    cfg = TrainConfig(
-        task="PickCube",
-        data=rgb_demos,
-        out=tmp_path / "joint",
-        steps=30,
-        batch_size=32,
-        lr=2e-3,
-        warmup=5,
-        weight_ema=0.0,
-        log_every=1,
-        eval_episodes=1,
-        wandb=False,
-        arch=PolicyArch(width=32, depth=1, heads=2, flow_steps=4),
-        encoder_steps=0,
-    )
+    cfg = tiny_rgb_config(rgb_demos, tmp_path / "joint", steps=30, encoder_steps=0)
     summary = train(cfg, progress=False)
     assert summary["encoder_steps"] == 0 and "encoder_seconds" not in summary
     assert not list((cfg.out / "logs").rglob("encoder"))
