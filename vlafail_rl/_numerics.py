@@ -16,7 +16,7 @@ def flush_denormals() -> Iterator[bool]:
 
     Training an image encoder produces denormals (the backward pass of its GELUs, for very
     negative inputs), and CPU arithmetic on them is slow: one training step of the default
-    image encoder took 0.70 s with them and 0.24 s flushed (batch 128 at 64 x 64, one
+    image encoder took 1.25 s with them and 0.23 s flushed (batch 128 at 64 x 64, one
     thread; ``benchmarks/bench_denormals.py``). Values below about 1e-38 become 0, which
     changes no result that matters. The setting the thread had before is restored after.
 

@@ -22,7 +22,7 @@ from vlafail_rl.envs.tasks.ood import OODMixin
 # ManiSkill's base_camera position for these tasks, narrowed from 90 deg to 0.8 rad (46 deg)
 # and aimed at the tabletop workspace: at 64 x 64 a 4 cm cube covers about 5 x 5 pixels
 # instead of 2 x 2, and an image encoder reads its position from a held-out first frame to
-# about 1 cm instead of 3 (docs/envs.md, "The task camera of image policies").
+# about 1 cm instead of 3 (docs/envs.md, RGB observations, "The camera").
 WORKSPACE_CAMERA = ((0.3, 0.0, 0.6), (-0.03, 0.0, 0.06), 0.8)
 
 __all__ = [
