@@ -6,6 +6,7 @@ import json
 import multiprocessing as mp
 import os
 import subprocess
+import socket
 import sys
 from pathlib import Path
 
@@ -89,7 +90,91 @@ def test_lock_of_a_dead_process_is_taken_over(tmp_path, caplog):
     (tmp_path / LOCK_NAME).write_text(json.dumps({"pid": dead, "host": socket.gethostname()}))
     with OutputLock(tmp_path, "resume"):
         assert json.loads((tmp_path / LOCK_NAME).read_text())["pid"] == os.getpid()
-    assert "no longer runs" in caplog.text
+    assert "no longer holds it" in caplog.text
+
+
+@pytest.mark.parametrize("content", ["", "{garbled", "[1, 2]"])
+def test_empty_or_garbled_lock_file_is_never_stuck(tmp_path, content):
+    """A kill between creating the lock file and writing its owner, or a full disk, leaves an
+    empty or garbled file: nobody holds the OS lock, so the next writer takes it at once."""
+    (tmp_path / LOCK_NAME).write_text(content)
+    with OutputLock(tmp_path, "after a crash"):
+        assert json.loads((tmp_path / LOCK_NAME).read_text())["purpose"] == "after a crash"
+    assert not (tmp_path / LOCK_NAME).exists()
+
+
+def test_lock_held_by_a_process_killed_with_sigkill_is_taken_over(tmp_path):
+    code = (
+        "import sys, time; from vlafail_rl._io import OutputLock\n"
+        f"OutputLock({str(tmp_path)!r}, 'doomed').acquire(); print('held', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        with pytest.raises(OutputBusyError, match="doomed"):
+            OutputLock(tmp_path).acquire()
+        proc.kill()
+        proc.wait(timeout=30)
+        with OutputLock(tmp_path, "next"):  # the kernel dropped the dead process's lock
+            assert json.loads((tmp_path / LOCK_NAME).read_text())["purpose"] == "next"
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+
+
+_CONTENDER = """
+import os, sys, time
+from vlafail_rl._io import OutputBusyError, OutputLock
+folder, log, start, rounds = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
+while time.time() < start:
+    time.sleep(0.001)
+held = 0
+for _ in range(rounds):
+    try:
+        with OutputLock(folder, "contender"):
+            held += 1
+            fd = os.open(log, os.O_WRONLY | os.O_APPEND | os.O_CREAT)
+            os.write(fd, f"enter {os.getpid()}\\n".encode())
+            time.sleep(0.002)
+            os.write(fd, f"exit {os.getpid()}\\n".encode())
+            os.close(fd)
+    except OutputBusyError:
+        pass
+print(held)
+"""
+
+
+@pytest.mark.parametrize("stale", ["dead-owner", "empty"])
+def test_many_contenders_never_hold_the_lock_together(tmp_path, stale):
+    """Eight processes race for one folder whose lock file was left stale, many times over:
+    the log of who held the lock must alternate enter/exit of one process at a time."""
+    import time
+
+    folder, log = tmp_path / "out", tmp_path / "log.txt"
+    folder.mkdir()
+    stale_doc = (
+        json.dumps({"pid": 2**22 + 1, "host": socket.gethostname()})
+        if stale == "dead-owner"
+        else ""
+    )
+    (folder / LOCK_NAME).write_text(stale_doc)
+    start = time.time() + 3.0
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _CONTENDER, str(folder), str(log), str(start), "40"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(8)
+    ]
+    held = [int(p.communicate(timeout=120)[0]) for p in procs]
+    assert all(p.returncode == 0 for p in procs)
+    lines = log.read_text().splitlines()
+    assert sum(held) >= 8 and len(lines) == 2 * sum(held)
+    for enter, leave in zip(lines[::2], lines[1::2], strict=True):
+        assert enter.startswith("enter ") and leave == "exit " + enter.split()[1], (enter, leave)
+    assert not (folder / LOCK_NAME).exists()
 
 
 def test_output_paths_that_are_files_are_refused_before_work(tmp_path):

@@ -3,9 +3,9 @@
 - :func:`atomic_write` / :func:`atomic_write_text`: write to a temporary file whose name is
   unique to this process and call (so two writers never share one), then rename it over the
   target; an interrupted write leaves the target as it was and no temporary behind.
-- :class:`OutputLock`: one writer per output folder. A lock file holds the owner's pid, host
-  and command; a second writer fails with an error naming them. A lock left by a process that
-  no longer runs on this host is taken over with a warning.
+- :class:`OutputLock`: one writer per output folder, an OS lock (``flock``) on a lock file
+  that records the owner's pid, host and command; a second writer fails with an error naming
+  them. The lock ends with its process, so a lock file left behind is taken over.
 - :func:`read_json`, :func:`check_output_dir`, :func:`check_output_file`: errors that name the
   file and say what was expected, instead of tracebacks; :func:`json_dumps`: strict JSON.
 """
@@ -171,27 +171,34 @@ def check_output_file(path: str | Path, arg: str = "output file") -> Path:
     return path
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
 class OutputBusyError(RuntimeError):
     """Another process is writing the same output folder."""
 
 
+def _read_owner(fd: int) -> dict[str, Any]:
+    """The owner record in an open lock file ({} when empty or garbled)."""
+    try:
+        os.lseek(fd, 0, os.SEEK_SET)
+        data = os.read(fd, 1 << 16)
+        doc = json.loads(data.decode()) if data.strip() else {}
+        return doc if isinstance(doc, dict) else {}
+    except (OSError, ValueError):
+        return {}
+
+
 class OutputLock:
-    """One writer per output folder: an exclusive lock file with the owner's pid and host.
+    """One writer per output folder: an OS lock (``flock``) on a lock file in the folder.
 
     Use as a context manager around everything that writes the folder. A second writer (in
     another process, or a nested writer in this one) fails at once with
-    :class:`OutputBusyError`, naming the owner. A lock whose owner process is gone (same host,
-    pid no longer running) is taken over with a warning.
+    :class:`OutputBusyError`, naming the owner recorded in the lock file (pid, host, command,
+    since when). The lock is the kernel's, not the file's existence: it is taken atomically,
+    and it ends with the process that holds it, however that process ends (``kill -9``
+    included). A lock file left behind by a dead process, or left empty or garbled (a kill
+    between taking the lock and writing the owner, a full disk), is simply taken over, with
+    a warning naming the previous owner where the file records one. On release the file is
+    removed while still locked; a contender that opened the removed file notices that it no
+    longer is the folder's lock file and tries again, so two processes never both hold it.
 
     Args:
         folder: the output folder (created if missing).
@@ -207,20 +214,33 @@ class OutputLock:
         False
     """
 
+    _ATTEMPTS = 50
+
     def __init__(self, folder: str | Path, purpose: str = "vlafail") -> None:
         self.folder = check_output_dir(folder)
         self.purpose = purpose
         self.path = self.folder / LOCK_NAME
-        self._held = False
+        self._fd: int | None = None
 
-    def _owner(self) -> dict[str, Any]:
-        try:
-            doc = json.loads(self.path.read_text())
-            return doc if isinstance(doc, dict) else {}
-        except (OSError, ValueError):
-            return {}
+    def _busy(self, fd: int) -> OutputBusyError:
+        owner = _read_owner(fd)
+        if owner:
+            who = (
+                f"{owner.get('purpose')}, pid {owner.get('pid')} on {owner.get('host')}, "
+                f"since {owner.get('since')}"
+            )
+        else:
+            who = "its owner has not recorded itself yet"
+        return OutputBusyError(
+            f"{self.folder} is being written by another process ({who}): one writer per "
+            "folder; wait for it or use another output folder"
+        )
 
     def acquire(self) -> None:
+        import fcntl
+
+        if self._fd is not None:
+            raise OutputBusyError(f"{self.path} is held by this OutputLock already")
         self.folder.mkdir(parents=True, exist_ok=True)
         me = {
             "pid": os.getpid(),
@@ -229,45 +249,54 @@ class OutputLock:
             "command": " ".join(sys.argv),
             "since": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
-        for _ in range(2):
+        for _ in range(self._ATTEMPTS):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                owner = self._owner()
-                pid, host = owner.get("pid"), owner.get("host")
-                if (
-                    isinstance(pid, int)
-                    and host == me["host"]
-                    and pid != me["pid"]
-                    and not _pid_alive(pid)
-                ):
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                err = self._busy(fd)
+                os.close(fd)
+                raise err from None
+            except BaseException:
+                os.close(fd)
+                raise
+            try:
+                same = os.path.samestat(os.fstat(fd), os.stat(self.path))
+            except FileNotFoundError:
+                same = False
+            if not same:  # the holder released (and removed) it after we opened it: retry
+                os.close(fd)
+                continue
+            try:
+                previous = _read_owner(fd)
+                if previous.get("pid") is not None:
                     logger.warning(
-                        "%s: taking over the lock of pid %d (%s), which no longer runs",
+                        "%s: taking over the lock left by pid %s (%s), which no longer holds it",
                         self.path,
-                        pid,
-                        owner.get("purpose"),
+                        previous.get("pid"),
+                        previous.get("purpose"),
                     )
-                    with contextlib.suppress(FileNotFoundError):
-                        self.path.unlink()
-                    continue
-                raise OutputBusyError(
-                    f"{self.folder} is being written by another process ({owner.get('purpose')}"
-                    f", pid {pid} on {host}, since {owner.get('since')}): one writer per folder; "
-                    f"wait for it, use another output folder, or delete {self.path} if that "
-                    "process is gone"
-                ) from None
-            with os.fdopen(fd, "w") as fh:
-                json.dump(me, fh)
-            self._held = True
+                os.ftruncate(fd, 0)
+                os.lseek(fd, 0, os.SEEK_SET)
+                os.write(fd, json.dumps(me).encode())
+            except BaseException:
+                with contextlib.suppress(OSError):
+                    self.path.unlink()
+                os.close(fd)
+                raise
+            self._fd = fd
             return
-        raise OutputBusyError(f"could not take the lock {self.path}")
+        raise OutputBusyError(f"could not take the lock {self.path}: it kept being replaced")
 
     def release(self) -> None:
-        if self._held:
-            self._held = False
-            if self._owner().get("pid") == os.getpid():
-                with contextlib.suppress(FileNotFoundError):
-                    self.path.unlink()
+        fd, self._fd = self._fd, None
+        if fd is None:
+            return
+        try:
+            with contextlib.suppress(FileNotFoundError):
+                self.path.unlink()  # removed while still held: see the class docstring
+        finally:
+            os.close(fd)
 
     def __enter__(self) -> OutputLock:
         self.acquire()
