@@ -17,6 +17,57 @@ from vlafail_rl.pipeline.cache import StageCache, digest, file_digest, stage_res
 from vlafail_rl.pipeline.run import load_task_results, report_from_cache
 
 
+def _chained(stage_dir: Path) -> str:
+    """The key later stages read, from the definition: the digest of the inputs' digest and
+    of every file the stage wrote (name -> sha256)."""
+    doc = json.loads((stage_dir / "stage.json").read_text())
+    files = {
+        rel: file_digest(stage_dir / rel) for rel in doc["files"] if (stage_dir / rel).is_file()
+    }
+    assert doc["output_files"] == files and doc["outputs"] == digest(files)
+    return digest({"inputs": doc["key"], "outputs": doc["outputs"]})
+
+
+def _chain(cache: StageCache, payload: bytes) -> list[dict]:
+    """Three stages, each reading the one before by its key: a writes ``payload``."""
+    a = cache.run("a", {"x": 1}, lambda d: (d / "a.bin").write_bytes(payload) and {})
+    b = cache.run("b", {"a": a["key"]}, lambda d: (d / "b.txt").write_text(a["key"]) and {})
+    c = cache.run("c", {"b": b["key"]}, lambda d: (d / "c.txt").write_text(b["key"]) and {})
+    return [a, b, c]
+
+
+def test_a_recomputed_stage_with_other_bytes_reruns_everything_downstream(tmp_path):
+    """The failure prevented: a killed pipeline reran a scores stage (other bytes), and the
+    evaluate and report stages after it stayed cached, describing scores no longer on disk."""
+    cache = StageCache(tmp_path)
+    _chain(cache, b"scores v1")
+    marker = tmp_path / "a" / "stage.json"
+    doc = json.loads(marker.read_text())
+    marker.write_text(json.dumps({**doc, "done": False}))  # as if killed while rerunning
+    _chain(cache, b"scores v2")
+    assert cache.events[3:] == [("a", "ran"), ("b", "ran"), ("c", "ran")]
+    assert (tmp_path / "c" / "c.txt").read_text() == _chained(tmp_path / "b")
+    # recomputed with the same bytes: nothing after it reruns
+    marker.write_text(json.dumps({**json.loads(marker.read_text()), "done": False}))
+    _chain(cache, b"scores v2")
+    assert cache.events[6:] == [("a", "ran"), ("b", "skipped"), ("c", "skipped")]
+
+
+def test_a_stage_whose_files_changed_after_it_finished_reruns_in_place(tmp_path, caplog):
+    cache = StageCache(tmp_path)
+    _chain(cache, b"v1")
+    (tmp_path / "a" / "a.bin").write_bytes(b"edited by hand")
+    (tmp_path / "a" / "user-notes.txt").write_text("not the stage's")
+    _chain(cache, b"v1")
+    assert cache.events[3:] == [("a", "ran"), ("b", "skipped"), ("c", "skipped")]
+    assert "changed or went missing" in caplog.text
+    assert (tmp_path / "a" / "a.bin").read_bytes() == b"v1"
+    assert (tmp_path / "a" / "user-notes.txt").exists()
+    (tmp_path / "a" / "a.bin").unlink()  # lost: the stage reruns and writes it again
+    _chain(cache, b"v1")
+    assert cache.events[6:] == [("a", "ran"), ("b", "skipped"), ("c", "skipped")]
+
+
 def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
     calls = []
 
@@ -29,9 +80,10 @@ def test_unchanged_inputs_skip_and_changed_inputs_recompute(tmp_path):
         return {"n": len(calls)}
 
     cache = StageCache(tmp_path)
-    assert cache.run("s", {"a": 1}, fn) == {"n": 1, "key": digest({"a": 1})}
+    first = cache.run("s", {"a": 1}, fn)
+    assert first == {"n": 1, "key": _chained(tmp_path / "s")}
     mtime = (tmp_path / "s" / "out.txt").stat().st_mtime_ns
-    assert cache.run("s", {"a": 1}, fn) == {"n": 1, "key": digest({"a": 1})}
+    assert cache.run("s", {"a": 1}, fn) == first
     assert len(calls) == 1 and (tmp_path / "s" / "out.txt").stat().st_mtime_ns == mtime
     # changed inputs remove the stage's own files, then recompute
     assert cache.run("s", {"a": 2}, fn)["n"] == 2
@@ -172,7 +224,11 @@ def test_moved_run_folder_is_read_at_its_new_place_not_the_old_one(tmp_path, mon
     assert train["checkpoint"] == "moved/PushCube/train/checkpoint"
     assert train["nested"] == [{"p": "moved/PushCube/train/checkpoint"}]
     assert Path(train["checkpoint"], "w.bin").read_text() == "trained"
-    assert roll == {"path": "moved/PushCube/r", "suite": "id", "key": digest({})}
+    assert roll == {
+        "path": "moved/PushCube/r",
+        "suite": "id",
+        "key": _chained(Path("moved/PushCube/r")),
+    }
     assert stage_result(Path("moved/PushCube/train"))["checkpoint"] == train["checkpoint"]
 
 

@@ -1,14 +1,17 @@
 """Stage caching: a stage reruns only when its inputs changed.
 
 Each stage owns a directory holding ``stage.json``: the digest of the stage's inputs (its
-config values and the keys of the stages it reads), whether it finished, and its result.
-The result carries that digest as ``"key"``: downstream stages depend on an upstream stage's
-*key* (its recipe), not on the bytes it wrote, so recomputing a stage whose float results
-differ in the last bit (BLAS kernels are not bitwise reproducible across processes) does not
-invalidate everything after it.
-A stage whose digest matches and that finished is skipped; one that was interrupted with the
-same inputs is rerun in place (collections and demo generation resume, so finished work is
-kept); one whose inputs changed has its own files removed first.
+config values and the keys of the stages it reads), whether it finished, its result, and the
+digest of the files it wrote (``outputs``: every file's sha256, by relative name; W&B's log
+folders aside). The result
+carries ``"key"``, the digest of both: downstream stages depend on an upstream stage's key,
+so they rerun whenever an upstream stage is recomputed with other bytes (BLAS kernels are not
+bitwise reproducible across processes, and a resumed collection may differ from an
+uninterrupted one), and stay cached when its files are the same.
+A stage whose inputs match, that finished and whose files are still what it wrote is skipped;
+one whose files changed or went missing since (edited by hand, a partial copy) is rerun in
+place, as is one that was interrupted with the same inputs (collections and demo generation
+resume, so finished work is kept); one whose inputs changed has its own files removed first.
 
 Nothing is lost and nothing is read from the wrong place:
 
@@ -49,6 +52,7 @@ __all__ = [
     "StageEvent",
     "digest",
     "file_digest",
+    "output_files",
     "read_stage",
     "stage_hook",
     "stage_result",
@@ -122,6 +126,28 @@ def file_digest(path: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
+UNHASHED_FOLDERS = ("wandb",)
+"""Folders of a stage whose files are logs, not results: W&B's run folders, which its
+service process still writes after the stage finished."""
+
+
+def output_files(d: Path, files: list[str]) -> dict[str, str | None]:
+    """Each of the stage's own result files (relative name) -> sha256 of its bytes (None:
+    missing); folders and the files in :data:`UNHASHED_FOLDERS` are not hashed."""
+    return {
+        rel: file_digest(d / rel) if (d / rel).is_file() else None
+        for rel in sorted(files)
+        if PurePosixPath(rel).parts[0] not in UNHASHED_FOLDERS
+        and ((d / rel).is_file() or not os.path.lexists(d / rel))
+    }
+
+
+def _chained_key(key: str, outputs: str | None) -> str:
+    """The key downstream stages read: the inputs' digest joined with the outputs' (a record
+    written before outputs were recorded keeps the inputs' digest alone)."""
+    return key if outputs is None else digest({"inputs": key, "outputs": outputs})
+
+
 def _what_to_do(marker: Path) -> str:
     d = marker.parent
     return (
@@ -171,6 +197,8 @@ def read_stage(stage_dir: str | Path) -> dict[str, Any] | None:
         _check_names(marker, doc, "preexisting")
         if doc["done"]:
             _check_names(marker, doc, "files")
+            if not isinstance(doc.get("outputs", ""), str):
+                raise _malformed(marker, "'outputs' must be a digest string")
             pointers = doc.get("relative_paths")
             if not isinstance(pointers, list) or not all(
                 isinstance(p, list) and p and all(isinstance(k, (str, int)) for k in p)
@@ -317,8 +345,9 @@ class StageCache:
     ) -> dict[str, Any]:
         """The result of stage ``name``: cached if ``inputs`` are unchanged, else ``fn(dir)``.
 
-        ``fn`` receives the stage directory and returns a JSON-able dict; the stage's input
-        digest is added to it as ``"key"`` for later stages to depend on. Paths in the
+        ``fn`` receives the stage directory and returns a JSON-able dict; the digest of the
+        stage's inputs and of the files it wrote is added to it as ``"key"`` for later stages
+        to depend on. Paths in the
         result (``PathLike`` values, and strings naming existing files) that lie inside
         ``root`` are returned joined to ``root`` (as stored, then read back), also when the
         root was moved since the stage ran.
@@ -334,13 +363,32 @@ class StageCache:
         doc = read_stage(d)
         preexisting: list[str] | None = None
         if doc is not None:
-            if doc["key"] == key and doc["done"]:
+            recorded = doc.get("outputs") if doc["done"] else None
+            changed: list[str] = []
+            if doc["key"] == key and recorded is not None:
+                now = output_files(d, doc["files"])
+                if digest(now) != recorded:
+                    was = doc.get("output_files") or {}
+                    changed = [rel for rel, h in now.items() if was.get(rel) != h] or ["?"]
+            if doc["key"] == key and doc["done"] and not changed:
                 logger.info("stage %s: inputs unchanged, skipped", name)
-                result = {**_resolve(doc, Path(self.root), marker), "key": key}
+                result = {
+                    **_resolve(doc, Path(self.root), marker),
+                    "key": _chained_key(key, recorded),
+                }
                 seconds = doc.get("seconds")
                 seconds = float(seconds) if isinstance(seconds, (int, float)) else None
                 return self._notify(name, "skipped", seconds, result)
-            if doc["key"] == key:
+            if doc["key"] == key and changed:
+                logger.warning(
+                    "stage %s: its files in %s changed or went missing since it finished (%s); "
+                    "rerunning it in place (every later stage reruns if its files differ)",
+                    name,
+                    d,
+                    ", ".join(changed[:5]) + (", ..." if len(changed) > 5 else ""),
+                )
+                preexisting = sorted(_entries(d) - set(doc["files"]))  # not the stage's
+            elif doc["key"] == key:
                 logger.info("stage %s: interrupted earlier, rerunning in place", name)
                 # a record of an older vlafail has no list: keep all that is there
                 preexisting = doc.get("preexisting")
@@ -354,8 +402,12 @@ class StageCache:
         start_doc = {**record, "done": False, "preexisting": preexisting}
         atomic_write_text(marker, json.dumps(start_doc, indent=2, default=str))
         start = time.perf_counter()
-        result = {**fn(d), "key": key}
+        result = fn(d)
         seconds = time.perf_counter() - start
+        files = sorted(_entries(d) - set(preexisting))
+        hashes = output_files(d, files)
+        outputs = digest(hashes)
+        result = {**result, "key": _chained_key(key, outputs)}
         pointers: list[_Pointer] = []
         stored = _store(result, os.path.abspath(self.root), [], pointers)
         done_doc = {
@@ -365,7 +417,9 @@ class StageCache:
             "result": stored,
             "relative_paths": pointers,
             "preexisting": preexisting,
-            "files": sorted(_entries(d) - set(preexisting)),
+            "files": files,
+            "outputs": outputs,
+            "output_files": hashes,
         }
         text = json.dumps(done_doc, indent=2, default=str)
         atomic_write_text(marker, text)
