@@ -1,6 +1,8 @@
 """Collect scored rollouts in batch the way a user writes it, and react to FAIL's alarm.
 
-The env gets vlafail's transforms; TorchRL's collector does the rest. Once FAIL's latched alarm
+The env gets vlafail's transforms, built from the thresholds file so that ACC runs with the
+settings the thresholds were calibrated with (``scored_transforms``); TorchRL's collector does
+the rest. Once FAIL's latched alarm
 fires in an env, the reaction below makes the robot hold position (zero motion, gripper as
 last commanded) for the rest of that episode; swap ``HoldOnAlarm`` for your own code (page a
 human, switch to a fallback controller).
@@ -21,13 +23,13 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
-from torchrl.envs import Compose, TransformedEnv
+from torchrl.envs import TransformedEnv
 
 from vlafail_rl.calibration import ThresholdSet
 from vlafail_rl.detectors import LLMDStatistics
-from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
+from vlafail_rl.envs import ChunkConfig, ManiSkillEnv, get_task
 from vlafail_rl.policies import FlowPolicyActor, load_policy
-from vlafail_rl.transforms import ACCScore, FailureMonitor, LLMDScore
+from vlafail_rl.transforms import scored_transforms
 
 
 class HoldOnAlarm(TensorDictModuleBase):
@@ -52,18 +54,12 @@ class HoldOnAlarm(TensorDictModuleBase):
         return td
 
 
-def make_env(
-    task: str, suite: str, chunk: ChunkConfig, stats: str, fingerprint: str, thresholds: str
-):
-    env = ManiSkillEnv(task, suite, chunk=chunk)
-    return TransformedEnv(
-        env,
-        Compose(
-            LLMDScore(LLMDStatistics.load(stats), expected_fingerprint=fingerprint),
-            ACCScore(executed=chunk.executed),
-            FailureMonitor(ThresholdSet.load(thresholds, require=["llmd", "acc"])),
-        ),
-    )
+def make_env(task: str, suite: str, chunk: ChunkConfig, stats: str, thresholds: str, seed: int):
+    """The task's env with LLMD, ACC and FAIL built from the thresholds: ACC's settings are
+    the ones they were calibrated with, and the statistics must be the calibration's."""
+    env = ManiSkillEnv(task, suite, chunk=chunk, seed=seed)
+    ts = ThresholdSet.load(thresholds, require=["llmd", "acc"])
+    return TransformedEnv(env, scored_transforms(ts, LLMDStatistics.load(stats)))
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -74,11 +70,16 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     parser.add_argument("--task", default="PickCube")
     parser.add_argument("--suite", default="id")
     parser.add_argument("--queries", type=int, default=48, help="policy queries to collect")
+    parser.add_argument("--seed", type=int, default=0, help="base seed of the episodes")
     args = parser.parse_args(argv)
     policy, meta = load_policy(args.ckpt)
-    chunk = ChunkConfig(policy.config.chunk_length, policy.config.executed)
+    task = get_task(args.task).name
+    ts = ThresholdSet.load(
+        args.thresholds, expected={"checkpoint": meta["fingerprint"], "task": task}
+    )
+    chunk = ChunkConfig(policy.config.chunk_length, int(ts.acc_settings()["executed"]))
     make = functools.partial(
-        make_env, args.task, args.suite, chunk, args.stats, meta["fingerprint"], args.thresholds
+        make_env, args.task, args.suite, chunk, args.stats, args.thresholds, args.seed
     )
     collector = Collector(
         make,
@@ -88,9 +89,12 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     )
     for batch in collector:
         nxt = batch["next"]
+        ends = nxt["done"].reshape(-1)
         summary = {
             "queries": batch.numel(),
             "alarm_rate": nxt["fail_alarm"].float().mean().item(),
+            "episodes": int(ends.sum()),
+            "episodes_alarmed": int(nxt["fail_alarm_latched"].reshape(-1)[ends].sum()),
             "mean_llmd": nxt["llmd_score"].mean().item(),
             "mean_acc": nxt["acc_score"].mean().item(),
         }

@@ -85,6 +85,7 @@ def main(argv: list[str] | None = None) -> dict:
             out=args.out / "calibration",
             workers=args.workers,
             seed=1,
+            demos=data,  # ACC's v_min by the demonstration rule, as the pipeline does
         )
     )
     episodes = load_rollouts(calib)

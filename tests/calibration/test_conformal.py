@@ -151,7 +151,7 @@ def test_min_calibration_size_matches_the_brute_force_rank():
 
 @pytest.mark.parametrize(
     ("value", "match"),
-    [("NaN", "is NaN"), ("-1.5", "is negative"), ("1e999", "is infinite")],
+    [("NaN", "is NaN"), ("-1.5", "is negative"), ("1e999", "not a finite number")],
 )
 def test_thresholds_file_with_a_non_finite_or_negative_value_is_refused(tmp_path, value, match):
     path = calibrate({"llmd": [[1.0]], "acc": [[0.1]]}, alpha=0.5).save(tmp_path / "t.json")
@@ -160,6 +160,19 @@ def test_thresholds_file_with_a_non_finite_or_negative_value_is_refused(tmp_path
     with pytest.raises(ValueError, match=match) as err:
         ThresholdSet.load(path)
     assert str(path) in str(err.value)
+
+
+def test_an_infinite_threshold_with_enough_episodes_is_called_inconsistent_not_too_few(tmp_path):
+    """The message never contradicts itself: 20 episodes are enough at alpha 0.05, so a null
+    threshold with n = 20 is an inconsistent file, not 'too few episodes'."""
+    cal = [[float(i)] for i in range(20)]
+    path = calibrate({"llmd": cal, "acc": cal}, alpha=0.05).save(tmp_path / "t.json")
+    doc = json.loads(path.read_text())
+    doc["detectors"]["llmd"]["threshold"] = None
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match="inconsistent") as err:
+        ThresholdSet.load(path)
+    assert "needs at least" not in str(err.value) and str(path) in str(err.value)
 
 
 def test_thresholds_bound_to_other_statistics_or_acc_settings_are_refused(tmp_path):

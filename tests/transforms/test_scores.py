@@ -194,3 +194,60 @@ def test_acc_transform_with_the_debiased_start_equals_the_offline_scores():
         td["next", "acc_score"].squeeze(-1), offline.float(), rtol=1e-4, atol=1e-6
     )
     assert float(td["next", "acc_score"][0]) == 0.0
+
+
+def bound_thresholds(stats, v_min=0.01096):
+    """Thresholds as `vlafail calibrate` writes them: bound to ACC's settings and the stats."""
+    import dataclasses
+
+    acc = {"chunk_length": 16, "executed": 8, "v_min": v_min, "ema": 0.9, "start": "zero"}
+    binding = {"checkpoint": "fp", "llmd_stats": stats.digest(), "acc": acc}
+    return dataclasses.replace(thresholds(), bound_to=binding)
+
+
+def test_monitor_refuses_an_acc_transform_with_other_settings_than_its_thresholds(stats):
+    """The failure prevented: scripts/collect_scored.py stacked ACCScore's default v_min of
+    1 mm beside thresholds calibrated with v_min from the demonstrations (10.96 mm), and FAIL
+    alarmed on most successful steps."""
+    env = TransformedEnv(
+        MAKE(seed=0),
+        Compose(LLMDScore(stats), ACCScore(executed=8), FailureMonitor(bound_thresholds(stats))),
+    )
+    with pytest.raises(ValueError, match=r"ACC v_min=0\.001 .*calibrated with 0\.01096"):
+        env.reset()
+    env.close()
+
+
+def test_monitor_refuses_llmd_statistics_other_than_its_thresholds(policy, stats):
+    other = LLMDStatistics.fit(
+        [policy.last_layer_features(torch.randn(256, 42)) + 1.0], checkpoint_fingerprint="fp"
+    )
+    env = TransformedEnv(
+        MAKE(seed=0),
+        Compose(
+            LLMDScore(other),
+            ACCScore(executed=8, v_min=0.01096),
+            FailureMonitor(bound_thresholds(stats)),
+        ),
+    )
+    with pytest.raises(ValueError, match="LLMD statistics .*calibrated with statistics"):
+        env.reset()
+    env.close()
+
+
+def test_scored_transforms_match_the_thresholds_and_score_like_the_offline_functions(
+    policy, stats
+):
+    from vlafail_rl.transforms import scored_transforms
+
+    ts = bound_thresholds(stats)
+    env = TransformedEnv(MAKE(seed=0), scored_transforms(ts, stats))
+    td = env.rollout(6, FlowPolicyActor(policy, noise="random"))
+    nxt = td["next"]
+    offline = acc_scores(nxt["chunk_ee_pos"].double(), executed=8, v_min=0.01096).float()
+    torch.testing.assert_close(nxt["acc_score"].squeeze(-1), offline, rtol=1e-4, atol=1e-6)
+    alarm = (nxt["llmd_score"] > ts["llmd"]) | (nxt["acc_score"] > ts["acc"])
+    assert torch.equal(nxt["fail_alarm"], alarm)
+    env.close()
+    with pytest.raises(ValueError, match="not the ones the thresholds were calibrated with"):
+        scored_transforms(bound_thresholds(stats), LLMDStatistics.fit([torch.randn(64, 16, 32)]))

@@ -34,6 +34,10 @@ __all__ = [
     "min_calibration_size",
 ]
 
+LATER_BINDINGS = ("task", "noise", "protocol")
+"""Binding entries that files of vlafail 0.2 and earlier do not record: checked only where
+the file records them."""
+
 THRESHOLDS_FORMAT = "vlafail-thresholds"
 THRESHOLDS_VERSION = 1
 
@@ -164,13 +168,34 @@ class ThresholdSet:
         diffs = [
             f"{key}={self.bound_to.get(key)!r}, not {value!r}"
             for key, value in expected.items()
-            if _canonical(self.bound_to.get(key)) != _canonical(value)
+            if not (key in LATER_BINDINGS and key not in self.bound_to)  # an older file
+            and _canonical(self.bound_to.get(key)) != _canonical(value)
         ]
         if diffs:
             raise ValueError(
                 f"{source} were calibrated for {'; '.join(diffs)}; recalibrate with "
                 "`vlafail calibrate` on rollouts collected with these settings"
             )
+
+    def acc_settings(self) -> dict[str, Any]:
+        """The ACC settings the thresholds were calibrated with (``chunk_length``,
+        ``executed``, ``v_min``, ``ema``, ``start``), to build a matching ACC transform.
+
+        Raises:
+            ValueError: if the thresholds record none (a file written by hand).
+
+        Example:
+            >>> acc = {"chunk_length": 16, "executed": 8, "v_min": 0.011, "ema": 0.9}
+            >>> ThresholdSet({}, 0.05, bound_to={"acc": acc}).acc_settings()["v_min"]
+            0.011
+        """
+        acc = self.bound_to.get("acc")
+        if not isinstance(acc, Mapping) or not {"executed", "v_min", "ema"} <= set(acc):
+            raise ValueError(
+                "the thresholds record no ACC settings (bound_to.acc with executed, v_min and "
+                f"ema); got {acc!r}: calibrate with `vlafail calibrate` on collected rollouts"
+            )
+        return dict(acc)
 
     def __getitem__(self, name: str) -> float:
         try:
@@ -257,7 +282,7 @@ class ThresholdSet:
             detectors = {
                 name: DetectorThreshold(
                     detector=name,
-                    threshold=math.inf if d["threshold"] is None else float(d["threshold"]),
+                    threshold=_threshold_value(name, d["threshold"], path),
                     alpha=float(d["alpha"]),
                     num_calibration=int(d["n"]),
                 )
@@ -291,6 +316,22 @@ class ThresholdSet:
         return out
 
 
+def _threshold_value(name: str, value: Any, source: object) -> float:
+    """A stored threshold: ``null`` (infinite) or a finite number."""
+    if value is None:
+        return math.inf
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"{source}: the threshold of {name!r} must be a number, got {value!r}")
+    if math.isnan(value):
+        raise ValueError(f"{source}: the threshold of {name!r} is NaN")
+    if not math.isfinite(value):
+        raise ValueError(
+            f"{source}: the threshold of {name!r} is {value!r}, not a finite number (an "
+            "infinite threshold is written null)"
+        )
+    return float(value)
+
+
 def _canonical(value: Any) -> str:
     return json.dumps(value, sort_keys=True, default=str)
 
@@ -308,10 +349,16 @@ def _check_threshold(
         )
     if math.isinf(value) and not allow_infinite:
         need = min_calibration_size(alpha)
+        if n >= need:
+            raise ValueError(
+                f"{source}: the threshold of {name!r} is infinite, but its {n} calibration "
+                f"episodes are enough for a finite one at alpha={alpha:g} (at least {need}): "
+                "the file is inconsistent (edited by hand?); recalibrate with `vlafail calibrate`"
+            )
         raise ValueError(
             f"{source}: the threshold of {name!r} is infinite, so it never alarms: {n} "
             f"calibration episode(s), but alpha={alpha:g} needs at least {need} successful ones; "
-            "collect more calibration rollouts or raise alpha"
+            "collect more calibration rollouts or raise the conformal level (--cp-alpha)"
         )
 
 

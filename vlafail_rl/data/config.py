@@ -137,12 +137,19 @@ class CollectConfig:
     """Policy sampling noise: fixed (deterministic, LLMD for free) or parallel."""
     thresholds: Path | None = None
     """Calibrated thresholds: adds FAIL's alarms to every step."""
-    v_min: float = 1e-3
-    """ACC's velocity floor (metres): below it, a chunk's motion range counts as this."""
-    acc_ema: float = 0.9
-    """ACC's smoothing factor (the EMA weight of the previous score; 0: raw scores)."""
-    acc_start: Literal["zero", "debiased"] = "zero"
-    """ACC's EMA start: zero (the paper's equation) or debiased (divided by 1 - ema^k)."""
+    v_min: float | None = None
+    """ACC's velocity floor (metres): below it, a chunk's motion range counts as this. None:
+    the value the --thresholds were calibrated with, else the rule from the --demos (the
+    pipeline's default), else 1 mm (with a warning)."""
+    acc_ema: float | None = None
+    """ACC's smoothing factor (the EMA weight of the previous score; 0: raw scores). None:
+    the --thresholds' value, else 0.9."""
+    acc_start: Literal["zero", "debiased"] | None = None
+    """ACC's EMA start: zero (the paper's equation) or debiased (divided by 1 - ema^k). None:
+    the --thresholds' value, else zero."""
+    demos: Path | None = None
+    """Demonstrations the policy was trained on: ACC's v_min then follows the pipeline's rule
+    (the median span of their moving overlap windows), unless --v-min or --thresholds set it."""
     protocol: Literal["fixed-horizon", "end-on-success"] = "fixed-horizon"
     """Episode protocol: fixed-horizon (every episode runs to the horizon) or end-on-success
     (an episode ends at its first success; a failure runs to the horizon)."""
@@ -162,11 +169,13 @@ class CollectConfig:
     None starts a local Ray instance with --workers CPUs."""
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.v_min, (int, float)) and math.isfinite(self.v_min)) or (
-            self.v_min <= 0
+        if self.v_min is not None and (
+            isinstance(self.v_min, bool)
+            or not (isinstance(self.v_min, (int, float)) and math.isfinite(self.v_min))
+            or self.v_min <= 0
         ):
             raise ValueError(f"v_min must be a positive number (metres), got {self.v_min!r}")
-        if not 0.0 <= self.acc_ema < 1.0:
+        if self.acc_ema is not None and not 0.0 <= self.acc_ema < 1.0:
             raise ValueError(
                 f"acc_ema (ACC's smoothing factor) must lie in [0, 1), got {self.acc_ema!r}"
             )
@@ -174,7 +183,7 @@ class CollectConfig:
             raise ValueError(
                 f"episodes and workers must be >= 1, got {self.episodes}, {self.workers}"
             )
-        if self.acc_start not in ACC_STARTS:
+        if self.acc_start is not None and self.acc_start not in ACC_STARTS:
             raise ValueError(
                 f"acc_start must be one of {', '.join(ACC_STARTS)}; got {self.acc_start!r}"
             )

@@ -47,7 +47,14 @@ from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs.registry import TaskSpec, get_suite, get_task, register_tasks
 from vlafail_rl.policies.module import resize_pixels
 
-__all__ = ["DemoConfig", "build_dataset", "generate_demos", "load_dataset", "make_demo"]
+__all__ = [
+    "DemoConfig",
+    "build_dataset",
+    "generate_demos",
+    "load_dataset",
+    "make_demo",
+    "vmin_from_dataset",
+]
 
 from vlafail_rl.data.config import (
     OBS_MODES,
@@ -596,4 +603,43 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
                 f"{path / 'data'}: {key} has shape {tuple(data[key].shape)}, but {meta_path} "
                 f"says (episodes, horizon, dim) = {shape}"
             )
+    _check_values(path / "data", data, doc["horizon"])
     return data, doc
+
+
+def _check_values(folder: Path, data: TensorDict, horizon: int) -> None:
+    """Refuses NaN or inf in a dataset's floating entries and demo lengths outside
+    ``[1, horizon]``, naming the entry's file."""
+    for key in sorted(data.keys()):
+        t = data.get(key)
+        if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+            bad = int((~torch.isfinite(t)).reshape(t.shape[0], -1).any(-1).nonzero()[0, 0])
+            raise ValueError(
+                f"{folder / (key + '.memmap')}: {key!r} holds NaN or inf (episode {bad} first); "
+                "a policy trained on it would learn NaN: regenerate the demonstrations"
+            )
+    lengths = data.get("demo_length").reshape(-1)
+    if lengths.numel() and (int(lengths.min()) < 1 or int(lengths.max()) > horizon):
+        raise ValueError(
+            f"{folder / 'demo_length.memmap'}: demo lengths must lie in [1, horizon = {horizon}], "
+            f"got {int(lengths.min())} .. {int(lengths.max())}"
+        )
+
+
+def vmin_from_dataset(path: str | Path, chunk_length: int, executed: int) -> float:
+    """ACC's ``v_min`` by the demonstration rule (:func:`vlafail_rl.detectors.vmin_from_demos`)
+    from a demo dataset's end-effector paths: what the pipeline's ``acc.v_min = "demos"``
+    computes, for policies of chunk length H = ``chunk_length`` executing R = ``executed``.
+
+    Raises:
+        FileNotFoundError, ValueError: naming the file, as :func:`load_dataset`.
+    """
+    from vlafail_rl.detectors import vmin_from_demos
+
+    data, _ = load_dataset(path)
+    return vmin_from_demos(
+        torch.as_tensor(data["ee_pos"]),
+        chunk_length,
+        executed,
+        lengths=torch.as_tensor(data["demo_length"]),
+    )

@@ -43,6 +43,7 @@ __all__ = [
     "episode_seed",
     "load_episode",
     "load_rollouts",
+    "resolve_acc",
     "threshold_binding",
 ]
 
@@ -237,6 +238,7 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     obs_mode, image_size = check_env_inputs(policy, cfg.obs_mode, cfg.image_size, cfg.ckpt)
     get_suite(cfg.task, cfg.suite, obs_mode)  # visual suites need an image policy
     executed_for(cfg, policy)
+    cfg = resolve_acc(cfg, policy)
     c = policy
     stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"])
     store_meta = collection_meta(cfg, spec.name, c, meta, stats)
@@ -254,6 +256,53 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
                 cfg, policy, stats, thresholds, meta["fingerprint"], store_meta, todo, progress
             )
     return out
+
+
+def resolve_acc(cfg: CollectConfig, policy: Any) -> CollectConfig:
+    """``cfg`` with ACC's ``v_min``, ``acc_ema`` and ``acc_start`` set where they are None.
+
+    Each comes from the first that has it: the value given; the thresholds file (the
+    settings it was calibrated with, so its alarms mean what calibration measured); for
+    ``v_min``, the demonstration rule on ``cfg.demos`` (what the pipeline uses); else ACC's
+    defaults (``v_min`` 1 mm, with a warning: that floor inflates the scores of a robot
+    holding still, and the benchmark found it worse for FAIL on every task).
+
+    Raises:
+        FileNotFoundError, ValueError: naming the file, for unreadable thresholds or demos.
+    """
+    from dataclasses import fields, replace
+
+    from vlafail_rl.detectors import ACCConfig
+
+    default = {f.name: f.default for f in fields(ACCConfig)}
+    bound: dict[str, Any] = {}
+    if cfg.thresholds is not None and None in (cfg.v_min, cfg.acc_ema, cfg.acc_start):
+        from vlafail_rl.calibration import ThresholdSet
+
+        try:
+            bound = ThresholdSet.load(cfg.thresholds).acc_settings()
+        except ValueError as err:
+            if "record no ACC settings" not in str(err):
+                raise
+    v_min = cfg.v_min
+    if v_min is None and "v_min" in bound:
+        v_min = float(bound["v_min"])
+        logger.info("ACC v_min %.4g m: the value %s was calibrated with", v_min, cfg.thresholds)
+    elif v_min is None and cfg.demos is not None:
+        from vlafail_rl.data.demos import vmin_from_dataset
+
+        v_min = vmin_from_dataset(cfg.demos, policy.chunk_length, executed_for(cfg, policy))
+        logger.info("ACC v_min %.4g m: the demonstration rule on %s", v_min, cfg.demos)
+    elif v_min is None:
+        v_min = float(default["v_min"])
+        logger.warning(
+            "ACC v_min: %g m, ACC's bare default (no --v-min, --thresholds or --demos); pass "
+            "--demos with the policy's demonstrations for the rule the pipeline uses",
+            v_min,
+        )
+    ema = cfg.acc_ema if cfg.acc_ema is not None else bound.get("ema", default["alpha"])
+    start = cfg.acc_start if cfg.acc_start is not None else bound.get("start", default["start"])
+    return replace(cfg, v_min=float(v_min), acc_ema=float(ema), acc_start=str(start))
 
 
 def executed_for(cfg: CollectConfig, policy: Any) -> int:
@@ -310,12 +359,16 @@ def acc_settings(cfg: CollectConfig, policy: Any) -> dict[str, Any]:
 
 def threshold_binding(episode_meta: dict[str, str]) -> dict[str, Any]:
     """What thresholds calibrated on a collection are valid for, from its episodes' metadata:
-    the checkpoint, the LLMD statistics and the ACC settings."""
+    the task, the checkpoint, the LLMD statistics, the ACC settings, the sampling mode and
+    the episode protocol."""
     try:
         return {
+            "task": episode_meta["task"],
             "checkpoint": episode_meta["fingerprint"],
             "llmd_stats": episode_meta["llmd_stats"],
             "acc": json.loads(episode_meta["acc"]),
+            "noise": episode_meta["noise"],
+            "protocol": episode_meta["protocol"],
         }
     except (KeyError, json.JSONDecodeError) as err:
         raise ValueError(
@@ -337,10 +390,15 @@ def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> 
     )
     if cfg.thresholds is None:
         return stats, None
+    from vlafail_rl.envs import get_task
+
     binding = {
+        "task": get_task(cfg.task).name,
         "checkpoint": fingerprint,
         "llmd_stats": stats.digest(),
         "acc": acc_settings(cfg, c),
+        "noise": cfg.noise,
+        "protocol": cfg.protocol,
     }
     from vlafail_rl.detectors import fail_members
 
@@ -614,7 +672,7 @@ def calibrate_rollouts(
         raise ValueError(
             f"{source}: {len(good)} successful episode(s) of {len(episodes)}, but alpha={a:g} "
             f"needs at least {need} for a finite threshold (with fewer, FAIL never alarms); "
-            "collect more calibration rollouts or raise --alpha"
+            "collect more calibration rollouts or raise --cp-alpha"
         )
     from vlafail_rl.detectors import detectors, fail_members
 

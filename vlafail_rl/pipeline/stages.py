@@ -248,18 +248,11 @@ def _vmin_stage(
     inputs = {"demos": demos["key"], "train": trained["key"], "rule": "median-moving-span"}
 
     def make(d: Path) -> dict[str, Any]:
-        from vlafail_rl.data.demos import load_dataset
-        from vlafail_rl.detectors import vmin_from_demos
+        from vlafail_rl.data.demos import vmin_from_dataset
         from vlafail_rl.policies import load_chunked_policy
 
         policy, _ = load_chunked_policy(trained["checkpoint"])
-        data, _ = load_dataset(demos["path"])
-        value = vmin_from_demos(
-            torch.as_tensor(data["ee_pos"]),
-            policy.chunk_length,
-            policy.executed,
-            lengths=torch.as_tensor(data["demo_length"]),
-        )
+        value = vmin_from_dataset(demos["path"], policy.chunk_length, policy.executed)
         logger.info("ACC v_min from the demonstrations: %.4g m", value)
         return {"rule": "demos: median span of the moving overlap windows", "v_min": value}
 

@@ -9,7 +9,7 @@ from vlafail_rl.transforms.baselines import (
     STACScore,
     baseline_generator_seed,
 )
-from vlafail_rl.transforms.scores import ACCScore, FailureMonitor, LLMDScore
+from vlafail_rl.transforms.scores import ACCScore, FailureMonitor, LLMDScore, scored_transforms
 
 __all__ = [
     "ACCScore",
@@ -19,4 +19,5 @@ __all__ = [
     "LLMDScore",
     "STACScore",
     "baseline_generator_seed",
+    "scored_transforms",
 ]

@@ -25,15 +25,17 @@ work on scored envs), and key names are constructor arguments.
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.envs.transforms import Compose, Transform
 
 from vlafail_rl.calibration import ThresholdSet
 from vlafail_rl.detectors import ACCConfig, ACCState, LLMDStatistics, acc_step
 
-__all__ = ["ACCScore", "FailureMonitor", "LLMDScore"]
+__all__ = ["ACCScore", "FailureMonitor", "LLMDScore", "scored_transforms"]
 
 
 def _reset_mask(tensordict: TensorDictBase, batch: torch.Size) -> torch.Tensor:
@@ -179,6 +181,17 @@ class ACCScore(Transform):
         self.raw_key = raw_key
         self.score_key = score_key
         self._state: ACCState | None = None
+        self.chunk_length: int | None = None
+        """H, once the first chunk was seen."""
+
+    def settings(self) -> dict[str, Any]:
+        """The settings scores depend on, named as a thresholds file's ``bound_to.acc``."""
+        c = self.config
+        out: dict[str, Any] = {"executed": c.executed, "v_min": c.v_min, "ema": c.alpha}
+        out["start"] = c.start
+        if self.chunk_length is not None:
+            out["chunk_length"] = self.chunk_length
+        return out
 
     def _ensure_state(self, positions: torch.Tensor) -> ACCState:
         flat = positions.reshape(-1, *positions.shape[-2:])
@@ -187,6 +200,7 @@ class ACCScore(Transform):
                 flat.shape[0], flat.shape[1], flat.shape[2], flat.dtype, flat.device
             )
             self.config.resolve_overlap(flat.shape[1])  # fail early on a bad overlap
+            self.chunk_length = int(flat.shape[1])
         return self._state
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -233,9 +247,19 @@ class FailureMonitor(Transform):
         detectors: detector names to OR (default: the set's FAIL members, else all).
         score_keys: detector name -> score key (default ``"<name>_score"``).
         alarm_key, latched_key, first_alarm_key, step_key: output keys.
+        check_binding: check the score transforms of the same env against what the
+            thresholds are bound to (see below); False only for thresholds written by hand.
+
+    The thresholds hold only for scores computed as during calibration. When the env is
+    built (its specs) and at the first reset and step, the monitor compares the
+    :class:`ACCScore` and :class:`LLMDScore` of its env with the thresholds' ``bound_to``:
+    ACC's ``executed``, ``v_min``, ``ema``, ``start`` and chunk length, the LLMD statistics'
+    digest and their checkpoint. A difference is a ValueError naming the field and both
+    values. :func:`scored_transforms` builds a matching stack from the thresholds.
 
     Raises:
-        ValueError: if the thresholds file lacks one of ``detectors``.
+        ValueError: if the thresholds file lacks one of ``detectors``, or (at build, reset or
+            the first step) a score transform of the env differs from the thresholds' binding.
 
     Example:
         >>> from vlafail_rl.calibration import calibrate
@@ -253,9 +277,13 @@ class FailureMonitor(Transform):
         latched_key: str = "fail_alarm_latched",
         first_alarm_key: str = "fail_first_alarm_step",
         step_key: str = "fail_step",
+        check_binding: bool = True,
     ) -> None:
         names = tuple(detectors or thresholds.fail_members or tuple(thresholds.detectors))
         thresholds.require(names)
+        self.bound_to = dict(thresholds.bound_to)
+        self.check_binding = check_binding
+        self._checked: set[str] = set()
         keys = {n: (score_keys or {}).get(n, f"{n}_score") for n in names}
         super().__init__(
             in_keys=list(keys.values()),
@@ -284,7 +312,68 @@ class FailureMonitor(Transform):
         td.set(self.first_alarm_key, self._first.reshape(*batch, 1).clone())
         td.set(self.step_key, self._steps.reshape(*batch, 1).clone())
 
+    def _score_transforms(self) -> list[Transform]:
+        """The transforms of the env this monitor sits in (outermost TransformedEnv first)."""
+        from torchrl.envs import TransformedEnv
+
+        env = self.container
+        found: list[Transform] = []
+        while isinstance(env, TransformedEnv):
+            stack = [env.transform]
+            while stack:
+                t = stack.pop(0)
+                if isinstance(t, Compose):
+                    stack = list(t.transforms) + stack
+                else:
+                    found.append(t)
+            env = env.base_env
+        return found
+
+    def _check_stack(self) -> None:
+        """Compares the env's score transforms with the thresholds' binding (once each)."""
+        if not self.check_binding or not self.bound_to or self.container is None:
+            return
+        for t in self._score_transforms():
+            diffs: list[str] = []
+            if isinstance(t, ACCScore) and "acc" in self.bound_to and "acc" in self.detectors:
+                bound, have = self.bound_to["acc"], t.settings()
+                if "acc" + str(have.get("chunk_length")) in self._checked:
+                    continue
+                diffs = [
+                    f"ACC {k}={have[k]!r} (the thresholds were calibrated with {bound[k]!r})"
+                    for k in ("executed", "v_min", "ema", "start", "chunk_length")
+                    if k in have and k in bound and have[k] != bound[k]
+                ]
+                self._checked.add("acc" + str(have.get("chunk_length")))
+            elif (
+                isinstance(t, LLMDScore)
+                and "llmd" in self.detectors
+                and "llmd" not in self._checked
+            ):
+                want = self.bound_to.get("llmd_stats")
+                if want is not None and t.stats.digest() != want:
+                    diffs.append(
+                        f"LLMD statistics {t.stats.digest()!r} (the thresholds were calibrated "
+                        f"with statistics {want!r})"
+                    )
+                ckpt, fp = self.bound_to.get("checkpoint"), t.stats.checkpoint_fingerprint
+                if ckpt is not None and fp and fp != ckpt:
+                    diffs.append(
+                        f"statistics of checkpoint {fp!r} (the thresholds belong to checkpoint "
+                        f"{ckpt!r})"
+                    )
+                self._checked.add("llmd")
+            if diffs:
+                raise ValueError(
+                    "FailureMonitor: the score transforms do not compute the scores its "
+                    f"thresholds were calibrated on: {'; '.join(diffs)}. Build the transforms "
+                    "from the thresholds (vlafail_rl.transforms.scored_transforms) or "
+                    "recalibrate on rollouts scored with these settings"
+                )
+
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if len(self._checked) < 2:
+            self._check_stack()
         n = max(1, next_tensordict.batch_size.numel())
         alarm = torch.zeros(n, dtype=torch.bool, device=next_tensordict.device)
         for name, key in self.score_keys.items():
@@ -306,6 +395,7 @@ class FailureMonitor(Transform):
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
+        self._check_stack()
         n = max(1, tensordict_reset.batch_size.numel())
         if self._latched is None or self._latched.numel() != n:
             self._init_state(n, tensordict_reset.device)
@@ -320,6 +410,7 @@ class FailureMonitor(Transform):
         return tensordict_reset
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._check_stack()
         shape, dev = (*observation_spec.shape, 1), observation_spec.device
         observation_spec[self.alarm_key] = Categorical(2, shape=shape, dtype=torch.bool, device=dev)
         observation_spec[self.latched_key] = Categorical(
@@ -328,3 +419,54 @@ class FailureMonitor(Transform):
         observation_spec[self.first_alarm_key] = Unbounded(shape, dtype=torch.int64, device=dev)
         observation_spec[self.step_key] = Unbounded(shape, dtype=torch.int64, device=dev)
         return observation_spec
+
+
+def scored_transforms(
+    thresholds: ThresholdSet,
+    stats: LLMDStatistics,
+    *,
+    overlap: int | None = None,
+    **monitor_kwargs: Any,
+) -> Compose:
+    """LLMD, ACC and FAIL's monitor with exactly the settings ``thresholds`` were calibrated
+    with: ACC's ``executed``, ``v_min``, ``ema`` and ``start`` come from the thresholds'
+    binding, and the statistics must be the ones they were calibrated on.
+
+    Append the result to a chunked :class:`~vlafail_rl.envs.ManiSkillEnv` (in the process
+    that runs the policy), e.g. ``TransformedEnv(env, scored_transforms(ts, stats))``.
+
+    Raises:
+        ValueError: if the thresholds record no ACC settings, or ``stats`` are not the
+            statistics (or not of the checkpoint) the thresholds were calibrated with.
+
+    Example:
+        >>> import dataclasses, torch
+        >>> from vlafail_rl.calibration import calibrate
+        >>> from vlafail_rl.detectors import LLMDStatistics
+        >>> stats = LLMDStatistics.fit([torch.randn(64, 16, 8)])
+        >>> acc = {"chunk_length": 16, "executed": 8, "v_min": 0.011, "ema": 0.9, "start": "zero"}
+        >>> ts = calibrate({"llmd": [[1.0], [2.0]], "acc": [[0.1], [0.2]]}, alpha=0.5)
+        >>> ts = dataclasses.replace(ts, bound_to={"acc": acc, "llmd_stats": stats.digest()})
+        >>> [type(t).__name__ for t in scored_transforms(ts, stats)]
+        ['LLMDScore', 'ACCScore', 'FailureMonitor']
+        >>> scored_transforms(ts, stats)[1].config.v_min
+        0.011
+    """
+    acc = thresholds.acc_settings()
+    want = thresholds.bound_to.get("llmd_stats")
+    if want is not None and stats.digest() != want:
+        raise ValueError(
+            f"the LLMD statistics (digest {stats.digest()!r}) are not the ones the thresholds "
+            f"were calibrated with ({want!r}): load the statistics of that calibration"
+        )
+    return Compose(
+        LLMDScore(stats, expected_fingerprint=thresholds.bound_to.get("checkpoint")),
+        ACCScore(
+            executed=int(acc["executed"]),
+            overlap=overlap,
+            v_min=float(acc["v_min"]),
+            alpha=float(acc["ema"]),
+            start=str(acc.get("start", "zero")),
+        ),
+        FailureMonitor(thresholds, **monitor_kwargs),
+    )
