@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import logging
+from pathlib import Path
 
 import pytest
 import torch
@@ -271,6 +272,43 @@ def test_trajectory_after_a_grasp_equals_the_fresh_envs_bit_for_bit(fresh_grasp,
     td = env.reset_with_seed(5)
     again = env.rollout(GRASP_STEPS, replay(traj["action"]), auto_reset=False, tensordict=td)
     assert_same_tensordict(again, traj)
+
+
+POLICY_CHUNKS = Path(__file__).parent / "data" / "pickcube_policy_chunks.safetensors"
+"""Action chunks (H = 16, R = 8) a trained PickCube policy (the quick preset's checkpoint,
+fixed noise) chose in one env for ManiSkill seeds 101, 202 and 303: grasps, and the episode
+after them (its provenance is in the file's metadata). Replayed open loop, no policy runs."""
+
+
+def _replay_chunks(env: ManiSkillEnv, chunks: dict, seed: int) -> torch.Tensor:
+    td = env.reset_with_seed(seed)
+    obs = [td["observation"]]
+    for chunk in chunks[f"seed{seed}"]:
+        td["action"] = chunk
+        td = env.step(td)["next"]
+        obs.append(td["observation"])
+    return torch.stack(obs)
+
+
+@pytest.mark.parametrize("suite", ["id", "heavy", "distractors", "obs-noise"])
+def test_an_episode_does_not_depend_on_the_episodes_before_it(suite):
+    """The failure prevented: a resumed collection differed from an uninterrupted one from
+    the first grasp on (LLMD by up to 15, ACC by 0.05), because a plain reset left PhysX's
+    solver state of the episodes the same worker ran before. One suite per perturbation kind
+    (in distribution, object, scene, sensing); before the fix, episode 303 after 101 and 202
+    differed from a fresh env's by up to 8 mm on each of them."""
+    from safetensors.torch import load_file
+
+    chunks = load_file(str(POLICY_CHUNKS))
+    env = ManiSkillEnv("PickCube", suite, chunk=ChunkConfig(16, 8), seed=0)
+    _replay_chunks(env, chunks, 101)
+    _replay_chunks(env, chunks, 202)
+    after = _replay_chunks(env, chunks, 303)
+    env.close()
+    fresh_env = ManiSkillEnv("PickCube", suite, chunk=ChunkConfig(16, 8), seed=0)
+    fresh = _replay_chunks(fresh_env, chunks, 303)
+    fresh_env.close()
+    torch.testing.assert_close(after, fresh, rtol=0, atol=0)
 
 
 @pytest.mark.gpu

@@ -208,7 +208,7 @@ class _DemoMaker:
             return {"seed": seed, "ok": False, "reason": "motion planning failed"}
         from vlafail_rl.envs.maniskill import reset_with_fresh_contacts
 
-        # the first observation must not carry the previous demo's contacts (is_grasped)
+        # the demo must not depend on the demos before it (contacts, solver state)
         reset_with_fresh_contacts(self.ori_env, seed=seed)
         reset_with_fresh_contacts(self.env, seed=seed)
         from_pd_joint_pos(

@@ -25,7 +25,9 @@ they depend only on the env's own input and output):
 
 from __future__ import annotations
 
+import contextlib
 import logging
+from collections.abc import Iterator
 from typing import Any
 
 import gymnasium as gym
@@ -46,35 +48,74 @@ _SIM_BACKENDS = ("physx_cpu", "physx_cuda")
 _OBS_MODES = ("state", "rgb")
 
 
-def reset_with_fresh_contacts(
-    env: Any, seed: int | list[int] | None = None, options: dict[str, Any] | None = None
-) -> tuple[Any, dict[str, Any]]:
-    """``env.reset(seed, options)`` whose observation does not depend on the episode before.
+class _NoFullCollection:
+    """Stands in for the ``gc`` module in ManiSkill's scene teardown (see below)."""
 
-    SAPIEN's CPU PhysX system reports the contacts of its last ``step()``, and a reset only
-    sets poses: ManiSkill's contact-based quantities (``is_grasped`` in PickCube's
-    observation, StackCube's success) at reset would come from the previous episode's last
-    step (a fresh env, never stepped, reports none). On the CPU backend this takes one physics
-    step from the new configuration, which recomputes the contacts, and repeats the seeded
-    reset, which puts every pose, velocity and controller target back exactly; later steps are
-    bit for bit what they are without it (a state restore through ``set_state_dict`` is not:
-    it perturbs the next steps by ~1e-6). A reset that reconfigured the scene (a new PhysX
-    scene, without contacts) and the GPU backend (where one step would advance every batched
-    env) are left as they are. ``env`` is a ManiSkill env or a wrapper of one.
+    @staticmethod
+    def collect(*args: Any, **kwargs: Any) -> int:
+        return 0
+
+
+@contextlib.contextmanager
+def _without_forced_gc() -> Iterator[None]:
+    """ManiSkill's scene teardown calls ``gc.collect()`` to release GPU memory: a full
+    collection, about 200 ms in a process that holds torch (``benchmarks/bench_env.py``). On
+    the CPU backend the old scene goes by reference counting and Python's own collector, so
+    within this block ManiSkill's module sees a ``gc`` whose ``collect`` does nothing."""
+    from mani_skill.envs import sapien_env
+
+    original = sapien_env.gc
+    sapien_env.gc = _NoFullCollection
+    try:
+        yield
+    finally:
+        sapien_env.gc = original
+
+
+def reset_with_fresh_contacts(
+    env: Any,
+    seed: int | list[int] | None = None,
+    options: dict[str, Any] | None = None,
+    fresh_scene: bool = True,
+) -> tuple[Any, dict[str, Any]]:
+    """``env.reset(seed, options)`` whose episode does not depend on the episodes before.
+
+    Two things of an episode outlive a plain reset on SAPIEN's CPU PhysX, which only sets
+    poses and velocities:
+
+    - the solver's internal state (contact pairs, their order and caches, built up by the
+      episodes before): an episode that grasps an object then differs, from the first
+      contact on, by millimetres depending on which episodes the same process ran before
+      (so a resumed collection would not equal an uninterrupted one). With ``fresh_scene``
+      (the default) the reset rebuilds the scene (ManiSkill's reconfiguration), so every
+      episode starts from a new PhysX scene, as the first episode of a new env does;
+    - the contacts of the last ``step()``, which ManiSkill's contact-based quantities
+      (``is_grasped`` in PickCube's observation, StackCube's success) report at reset. So
+      one physics step from the new configuration recomputes them, and the seeded reset is
+      repeated, which puts every pose, velocity and controller target back exactly; later
+      steps are bit for bit what they are without it (a state restore through
+      ``set_state_dict`` is not: it perturbs the next steps by ~1e-6).
+
+    On the GPU backend both are left as they are (a reconfiguration, and one physics step,
+    would reset or advance every batched env). ``env`` is a ManiSkill env or a wrapper of one.
 
     Returns:
         ``(observation, info)`` of the reset.
     """
-    raw, info = env.reset(seed=seed, options=options or {})
     base = env.unwrapped
     if getattr(base, "backend", None) is not None and base.backend.sim_backend != "physx_cpu":
-        return raw, info
-    if info.get("reconfigure", False):
-        return raw, info
+        return env.reset(seed=seed, options=options or {})
+    if fresh_scene:
+        with _without_forced_gc():
+            env.reset(seed=seed, options={**(options or {}), "reconfigure": True})
+    else:
+        env.reset(seed=seed, options=options or {})
     base.scene.px.step()
     if base.reconfiguration_freq != 0:  # the repeat must not count towards reconfiguration
         base._reconfig_counter += 1
-    return env.reset(seed=seed, options=options or {})
+    return env.reset(
+        seed=seed, options={k: v for k, v in (options or {}).items() if k != "reconfigure"}
+    )
 
 
 def _episode_seed(base: int, env: int, count: int) -> int:
