@@ -26,12 +26,16 @@ from typing import Any
 
 __all__ = [
     "LOCK_NAME",
+    "DiskFullError",
     "OutputBusyError",
     "OutputLock",
     "atomic_write",
     "atomic_write_text",
+    "check_free_space",
     "check_output_dir",
     "check_output_file",
+    "check_writable",
+    "free_bytes",
     "json_dumps",
     "load_tensors",
     "read_json",
@@ -49,15 +53,106 @@ def temp_path(path: str | Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
 
 
+class DiskFullError(OSError):
+    """A write failed because the device is full (the message names the file)."""
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def free_bytes(folder: str | Path) -> int:
+    """Bytes free for this user on the device of ``folder`` (or of its nearest parent)."""
+    p = Path(folder).absolute()
+    while not p.exists():
+        p = p.parent
+    st = os.statvfs(p)
+    return st.f_bavail * st.f_frsize
+
+
+def _as_write_error(err: BaseException, path: Path) -> OSError | None:
+    """The one-line error for a failed write of ``path``, or None if it is another error.
+
+    Disk-full errors arrive as OSError (ENOSPC, EDQUOT) or as a library's own exception
+    whose message says so (safetensors' ``SafetensorError: ... No space left on device``).
+    """
+    import errno
+
+    text = str(err)
+    full = (isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)) or (
+        "No space left" in text or "Disk quota exceeded" in text
+    )
+    if full:
+        return DiskFullError(
+            errno.ENOSPC,
+            f"cannot write {path}: the disk is full ({free_bytes(path.parent)} bytes free on its "
+            "device); free some space or choose another output folder, then run the same "
+            "command again (finished work is kept)",
+        )
+    if isinstance(err, PermissionError) or (isinstance(err, OSError) and err.errno == errno.EROFS):
+        return PermissionError(
+            errno.EACCES, f"cannot write {path}: {err.strerror or err}; choose a writable folder"
+        )
+    return None
+
+
 @contextlib.contextmanager
 def _replacing(path: Path) -> Iterator[Path]:
     tmp = temp_path(path)
     try:
-        yield tmp
-        os.replace(tmp, path)
+        try:
+            yield tmp
+            if tmp.exists():  # the user's umask, as open() gives (some writers create 0600)
+                os.chmod(tmp, 0o666 & ~_umask())
+            os.replace(tmp, path)
+        except Exception as err:
+            mapped = _as_write_error(err, path)
+            if mapped is None:
+                raise
+            raise mapped from None
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def check_writable(folder: str | Path, arg: str = "output folder") -> Path:
+    """Refuses, before any long work, an output folder that cannot be written (read-only,
+    no permission): creates the folder if needed and a test file in it, then removes it.
+
+    Raises:
+        PermissionError: naming the folder.
+    """
+    folder = check_output_dir(folder, arg)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = temp_path(folder / ".write-test")
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise PermissionError(
+            f"{arg} {folder} cannot be written ({err.strerror or err}); choose a writable folder"
+        ) from None
+    return folder
+
+
+def check_free_space(folder: str | Path, need: int, what: str) -> None:
+    """Refuses, before long work, an output folder whose device has less than ``need`` bytes
+    free, naming both figures.
+
+    Raises:
+        DiskFullError: naming the folder, what needs the space, and the sizes.
+    """
+    import errno
+
+    free = free_bytes(folder)
+    if need > free:
+        raise DiskFullError(
+            errno.ENOSPC,
+            f"{what} needs about {need / 1e6:.0f} MB in {folder}, but its device has "
+            f"{free / 1e6:.0f} MB free; free some space, choose another folder or ask for less",
+        )
 
 
 def atomic_write(path: str | Path, writer: Callable[[Path], Any]) -> Path:

@@ -31,17 +31,41 @@ class Evaluate:
     """JSON file with "failed", "scores" and optionally "thresholds"."""
     output: Path | None = None
     """Optional path for the metrics as JSON."""
+    max_mb: int = 1024
+    """Largest scores file read (MB); parsing takes about 3-4 times its size in memory."""
+
+    def _read(self) -> dict:
+        if not self.scores.is_file():
+            raise FileNotFoundError(f"no scores file at {self.scores}")
+        size = self.scores.stat().st_size
+        if size > self.max_mb * 1e6:
+            raise ValueError(
+                f"{self.scores} is {size / 1e6:.0f} MB, more than --max-mb {self.max_mb} (reading "
+                "it takes 3-4 times that in memory); raise --max-mb if it is meant"
+            )
+        with open(self.scores, "rb") as fh:
+            head = fh.read(4096).lstrip()
+        if not head.startswith(b"{"):
+            raise ValueError(f"{self.scores} is not a JSON object (it does not start with '{{')")
+        try:
+            doc = json.loads(self.scores.read_bytes())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise ValueError(f"{self.scores} is not valid JSON: {err}") from None
+        if not isinstance(doc, dict):
+            raise ValueError(f"{self.scores} must hold a JSON object")
+        return doc
 
     def run(self) -> dict:
+        try:
+            return self._evaluate(self._read())
+        except (ValueError, TypeError) as err:
+            msg = str(err)
+            raise ValueError(msg if str(self.scores) in msg else f"{self.scores}: {msg}") from None
+
+    def _evaluate(self, doc: dict) -> dict:
         from vlafail_rl.detectors import fail_members, rank_fusion
         from vlafail_rl.metrics.summary import evaluate_detectors
 
-        if not self.scores.is_file():
-            raise FileNotFoundError(f"no scores file at {self.scores}")
-        try:
-            doc = json.loads(self.scores.read_text())
-        except json.JSONDecodeError as err:
-            raise ValueError(f"{self.scores} is not valid JSON: {err}") from None
         for key in ("failed", "scores"):
             if key not in doc:
                 raise ValueError(f"{self.scores} lacks the key {key!r}")

@@ -59,6 +59,21 @@ _RUNNERS = {
 }
 
 
+COMMANDS = (
+    "pipeline",
+    "report",
+    "demos",
+    "train",
+    "fit-llmd",
+    "collect",
+    "calibrate",
+    "score",
+    "evaluate",
+    "suites",
+    "synthetic-demo",
+)
+"""The subcommands, as the command table of the README lists them."""
+
 _USER_ERRORS = (ValueError, OSError, RuntimeError, KeyError)
 """Errors from bad input (arguments, files, a busy folder): one line, no traceback."""
 
@@ -128,6 +143,8 @@ def _import_plugins(args: list[str]) -> list[str]:
     import importlib
 
     names = [m for m in os.environ.get("VLAFAIL_PLUGINS", "").split(",") if m.strip()]
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.insert(0, os.getcwd())  # a plugin module next to the user, as `python -m` finds
     rest: list[str] = []
     it = iter(args)
     for a in it:
@@ -140,8 +157,42 @@ def _import_plugins(args: list[str]) -> list[str]:
     for name in names:
         if not name.strip():
             raise ImportError("--plugin needs a module name")
-        importlib.import_module(name.strip())
+        try:
+            importlib.import_module(name.strip())
+        except ImportError:
+            raise
+        except Exception as err:  # the plugin's own code failed: name it, in one line
+            raise _PluginError(
+                f"importing plugin module {name.strip()!r} raised {type(err).__name__}: {err}"
+            ) from err
     return rest
+
+
+class _PluginError(ImportError):
+    """A ``--plugin`` module raised while it was imported."""
+
+
+_INTERRUPTED = False
+
+
+def _on_sigint(signum: int, frame: object) -> None:
+    """Notes the interrupt, then raises KeyboardInterrupt as Python's own handler does: an
+    error that a library raises while it unwinds (a collector stopped mid-start) is then
+    still reported as the interrupt it is."""
+    global _INTERRUPTED
+    _INTERRUPTED = True
+    raise KeyboardInterrupt
+
+
+def _interrupted_message(cmd: object) -> str:
+    where = next(
+        (getattr(cmd, a) for a in ("out", "run_dir", "out_dir") if getattr(cmd, a, None)), None
+    )
+    kept = f" in {where}" if where is not None else ""
+    return (
+        f"vlafail: interrupted; everything finished so far is kept{kept} (episodes, demos, "
+        "stages); run the same command again to resume"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -158,12 +209,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = _import_plugins(args)
     except ImportError as err:
+        if debug:
+            raise
         print(f"vlafail: error: --plugin: {err}", file=sys.stderr)
         return 2
     args = _renamed_flags(args)
     if args[:1] == ["--version"]:
         print(f"vlafail-rl {__version__}")
         return 0
+    command = next((a for a in args if not a.startswith("-")), None)
+    if command is not None and command not in COMMANDS:
+        print(
+            f"vlafail: error: unknown command {command!r}; the commands are "
+            f"{', '.join(COMMANDS)} (vlafail --help)",
+            file=sys.stderr,
+        )
+        return 2
     try:
         cmd = tyro.cli(
             Command,
@@ -189,14 +250,29 @@ def main(argv: Sequence[str] | None = None) -> int:
     from vlafail_rl._numerics import flush_denormals_in_process
 
     flush_denormals_in_process()
+    import signal
+
+    global _INTERRUPTED
+    _INTERRUPTED = False
+    previous = signal.signal(signal.SIGINT, _on_sigint)
     try:
         _RUNNERS[type(cmd)](cmd)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(_interrupted_message(cmd), file=sys.stderr)
+        return 130
     except _USER_ERRORS as err:
+        if _INTERRUPTED and not debug:  # raised while unwinding from the interrupt
+            print(_interrupted_message(cmd), file=sys.stderr)
+            return 130
         if debug:
             raise
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"vlafail: error: {msg} (run with --debug for the traceback)", file=sys.stderr)
         return 2
+    finally:
+        signal.signal(signal.SIGINT, previous)
     return 0
 
 

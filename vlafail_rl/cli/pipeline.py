@@ -13,7 +13,6 @@ from typing import Annotated
 
 import tyro
 
-from vlafail_rl.envs.registry import TASKS
 from vlafail_rl.pipeline.config import PRESET_DESCRIPTIONS, PRESETS, PipelineConfig
 
 PipelineCommand = Annotated[
@@ -54,8 +53,9 @@ class Report:
 
     run_dir: Path
     """The pipeline's run directory."""
-    tasks: tuple[str, ...] = tuple(TASKS)
-    """Tasks to include (those not finished are named and left out)."""
+    tasks: tuple[str, ...] | None = None
+    """Tasks to include (those not finished are named and left out); default: the tasks the
+    run was started with."""
     out: Path | None = None
     """Report directory (default: <run_dir>/report)."""
     figures: bool = True

@@ -179,6 +179,15 @@ def _ray_collector(
 _EPISODE_FILE = re.compile(r"ep_(\d{6,})\.safetensors")
 
 
+def _episode_index(name: str) -> int | None:
+    """The index of an episode file name, or None: only the one spelling ``ep_{index:06d}``
+    counts (``ep_0000001`` would shadow ``ep_000001``)."""
+    m = _EPISODE_FILE.fullmatch(name)
+    if m is None or name != f"ep_{int(m.group(1)):06d}.safetensors":
+        return None
+    return int(m.group(1))
+
+
 def episode_files(out: str | Path) -> dict[int, Path]:
     """The episode files of a collection by index (from the file name), in index order.
 
@@ -187,11 +196,15 @@ def episode_files(out: str | Path) -> dict[int, Path]:
     """
     found: dict[int, Path] = {}
     for p in sorted((Path(out) / "episodes").glob("*.safetensors")):
-        m = _EPISODE_FILE.fullmatch(p.name)
-        if m is None:
-            logger.warning("ignoring %s: not an episode file name (ep_<index>.safetensors)", p)
+        index = _episode_index(p.name)
+        if index is None:
+            logger.warning(
+                "ignoring %s: not an episode file name (ep_<index>.safetensors, the index "
+                "written with at least six digits and no extra leading zeros)",
+                p,
+            )
             continue
-        found[int(m.group(1))] = p
+        found[index] = p
     return dict(sorted(found.items()))
 
 
@@ -252,6 +265,7 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
         _check_same_collection(out, store_meta)
         todo = [i for i in range(cfg.episodes) if i not in episode_files(out)]
         if todo:
+            _check_resources(cfg, policy, store_meta, len(todo))
             _collect(
                 cfg, policy, stats, thresholds, meta["fingerprint"], store_meta, todo, progress
             )
@@ -303,6 +317,44 @@ def resolve_acc(cfg: CollectConfig, policy: Any) -> CollectConfig:
     ema = cfg.acc_ema if cfg.acc_ema is not None else bound.get("ema", default["alpha"])
     start = cfg.acc_start if cfg.acc_start is not None else bound.get("start", default["start"])
     return replace(cfg, v_min=float(v_min), acc_ema=float(ema), acc_start=str(start))
+
+
+def episode_file_bytes(policy: Any, queries: int, obs_mode: str, image_size: int) -> int:
+    """An upper estimate of one episode file's size: per query the observation (at most 256
+    floats), the chunk and its predicted positions, a dozen scalars, and with rgb the image."""
+    h, d = policy.chunk_length, policy.action_dim
+    obs = int(getattr(policy, "obs_dim", 0) or 256)
+    per_query = 4 * (obs + h * d + h * 3 + 16)
+    if obs_mode == "rgb":
+        per_query += 3 * (image_size or 128) ** 2
+    return queries * per_query + 4096  # header and metadata
+
+
+def _check_resources(cfg: CollectConfig, policy: Any, meta: dict[str, str], todo: int) -> None:
+    """Before any worker starts: workers the machine can run, and the disk for the episodes.
+
+    Raises:
+        ValueError: for more process workers than CPUs.
+        DiskFullError: when the output's device lacks the space the episodes need.
+    """
+    import os
+
+    from vlafail_rl._io import check_free_space
+
+    cpus = os.cpu_count() or 1
+    if cfg.backend == "process" and cfg.workers > cpus:
+        raise ValueError(
+            f"--workers {cfg.workers}: this machine has {cpus} CPUs, and each worker runs its "
+            f"own simulator, so more workers than CPUs only slow collection down; use at most "
+            f"{cpus} (or --backend ray for a cluster)"
+        )
+    size = episode_file_bytes(
+        policy,
+        int(meta["horizon_queries"]),
+        meta["obs_mode"],
+        int(meta["image_size"]) if meta["image_size"].isdigit() else 0,
+    )
+    check_free_space(cfg.out, size * todo, f"collecting {todo} episodes")
 
 
 def executed_for(cfg: CollectConfig, policy: Any) -> int:
@@ -602,10 +654,12 @@ def load_episode(path: str | Path) -> Episode:
             observation holds NaN.
     """
     path = Path(path)
-    m = _EPISODE_FILE.fullmatch(path.name)
-    if m is None:
-        raise ValueError(f"{path} is not an episode file name (ep_<index>.safetensors)")
-    index = int(m.group(1))
+    index = _episode_index(path.name)
+    if index is None:
+        raise ValueError(
+            f"{path} is not an episode file name (ep_<index>.safetensors, the index written "
+            "with at least six digits and no extra leading zeros)"
+        )
     meta = _read_meta(path)
     try:
         steps = load_file(str(path))

@@ -216,15 +216,16 @@ def load_task_results(run_dir: Path, task: str) -> dict[str, Any] | None:
 
 def report_from_cache(
     run_dir: Path,
-    tasks: tuple[str, ...],
+    tasks: tuple[str, ...] | None,
     out: Path | None = None,
     figures: bool = True,
     wandb_mode: str | None = None,
 ) -> dict[str, Any]:
     """Rebuilds the report from the finished tasks of a run directory (computes nothing).
 
-    Each task keeps the seeds it was run with. Tasks without a finished ``evaluate`` stage
-    are left out and named in the result. The rebuilt report is logged as a
+    ``tasks`` None means the tasks the run was started with (its ``config.json``). Each task
+    keeps the seeds it was run with. Tasks without a finished ``evaluate`` stage are left out
+    and named in the result. The rebuilt report is logged as a
     ``report-<label>`` W&B run in the run folder's group (``wandb_mode``: offline, online or
     disabled; None: the run's own ``wandb_mode``, offline if its config has none).
 
@@ -246,12 +247,18 @@ def report_from_cache(
 
 
 def _report_from_cache(
-    run_dir: Path, tasks: tuple[str, ...], out: Path, figures: bool, wandb_mode: str | None
+    run_dir: Path, tasks: tuple[str, ...] | None, out: Path, figures: bool, wandb_mode: str | None
 ) -> dict[str, Any]:
     from vlafail_rl.report.build import build_report
 
     config_path = run_dir / "config.json"
     config = read_json(config_path, "run config") if config_path.is_file() else {}
+    if tasks is None:  # the run's own tasks, else every task folder it holds
+        recorded = config.get("tasks")
+        if isinstance(recorded, list) and all(isinstance(t, str) for t in recorded):
+            tasks = tuple(recorded)
+        else:
+            tasks = tuple(sorted(d.name for d in run_dir.iterdir() if (d / "evaluate").is_dir()))
     config = _report_config(config)
     runs, missing = [], []
     for task in tasks:

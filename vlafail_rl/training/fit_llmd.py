@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-from vlafail_rl._io import check_output_file
+from vlafail_rl._io import check_output_file, check_writable
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.detectors import LLMDStatistics
@@ -110,6 +110,7 @@ def fit_llmd_from_files(
     """
     name = "llmd_stats.safetensors" if token_wise else "llmd_stats_global.safetensors"
     path = check_output_file(Path(out) if out is not None else Path(ckpt) / name, "--out")
+    check_writable(path.parent, "the folder of --out")  # before the fit, not after it
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     policy, meta = load_chunked_policy(ckpt)
