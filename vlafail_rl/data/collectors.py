@@ -23,10 +23,14 @@ afterwards). Use it in place of ``collector.shutdown()`` for any collector you b
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import signal
+import threading
+from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["close_collector"]
+__all__ = ["close_collector", "workers_without_sigint"]
 
 logger = logging.getLogger(__name__)
 
@@ -62,3 +66,50 @@ def close_collector(collector: Any) -> None:
                 scheme.shutdown()
             except Exception as err:  # release the other schemes whatever happens
                 logger.warning("could not shut down weight-sync scheme %r: %s", scheme, err)
+
+
+@contextlib.contextmanager
+def workers_without_sigint() -> Iterator[None]:
+    """Starts worker processes (within the block) so that a Ctrl-C stops them cleanly.
+
+    A Ctrl-C in a terminal goes to every process of the foreground group: workers that are
+    still importing torch would each print a KeyboardInterrupt traceback, and a parent that
+    gives up while they start leaves them failing on its removed semaphores. So within the
+    block the fork and exec of each ``spawn`` start runs with SIGINT ignored (the child
+    inherits an ignored SIGINT, since an ignored signal stays ignored across exec and Python
+    then installs no handler for it), and an interrupt of this process is held back until
+    the block ends, where it is raised as KeyboardInterrupt: the workers are started by
+    then, and the collector's shutdown stops them.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    from multiprocessing import util
+
+    held: list[int] = []
+
+    def hold(signum: int, frame: Any) -> None:
+        if not held:
+            logger.warning("interrupted: stopping as soon as the workers have started")
+        held.append(signum)
+
+    spawnv = util.spawnv_passfds
+
+    def spawnv_ignoring_sigint(path: Any, args: Any, passfds: Any) -> int:
+        handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            return spawnv(path, args, passfds)
+        finally:
+            signal.signal(signal.SIGINT, handler)
+
+    previous = signal.signal(signal.SIGINT, hold)
+    util.spawnv_passfds = spawnv_ignoring_sigint
+    try:
+        yield
+    finally:
+        util.spawnv_passfds = spawnv
+        signal.signal(signal.SIGINT, previous)
+    if held:
+        if callable(previous):
+            previous(signal.SIGINT, None)  # the command's own handler (it notes the interrupt)
+        raise KeyboardInterrupt

@@ -29,6 +29,7 @@ PickCube demo) by :func:`~vlafail_rl.policies.module.resize_pixels`, the helper
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -427,18 +428,26 @@ def _run_parallel(
     record: Callable[[dict[str, Any]], None],
     have: Callable[[], int],
 ) -> None:
+    from vlafail_rl.data.collectors import workers_without_sigint
+
     ctx = get_context("spawn")  # fresh interpreters: no simulator state crosses a fork
     with ProcessPoolExecutor(
         cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=worker_args
     ) as pool:
         pending: set[Future] = set()
         seed_iter = iter(seeds)
+        first = True
         while True:
-            while len(pending) < 2 * cfg.workers and have() + len(pending) < cfg.num + cfg.workers:
-                seed = next(seed_iter, None)
-                if seed is None:
-                    break
-                pending.add(pool.submit(_work, seed))
+            # the first submissions start the workers: Ctrl-C reaches this process only
+            with workers_without_sigint() if first else contextlib.nullcontext():
+                while (
+                    len(pending) < 2 * cfg.workers and have() + len(pending) < cfg.num + cfg.workers
+                ):
+                    seed = next(seed_iter, None)
+                    if seed is None:
+                        break
+                    pending.add(pool.submit(_work, seed))
+            first = False
             if not pending:
                 return
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)

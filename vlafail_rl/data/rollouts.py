@@ -468,8 +468,6 @@ def _collect(
     todo: list[int],
     progress: bool,
 ) -> None:
-    from torchrl.collectors import Collector, MultiSyncCollector
-
     from vlafail_rl.detectors import detectors, fail_members
     from vlafail_rl.envs import get_suite, get_task
     from vlafail_rl.policies import PolicyActor
@@ -510,12 +508,55 @@ def _collect(
     # its `per_worker` episodes; with end-on-success the loop stops as soon as all are stored.
     total = w * per_worker * queries
     quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
-    if cfg.backend == "ray":
-        collector = _ray_collector(makers, actor, queries, total, cfg.ray_address)
-    elif w == 1:
-        collector = Collector(
-            makers[0], actor, frames_per_batch=queries, total_frames=total, **quiet
+    from vlafail_rl.data.collectors import close_collector, workers_without_sigint
+
+    bar = progress_bar(
+        total=len(todo),
+        desc=f"collect {store_meta['task']}/{cfg.suite}",
+        unit="ep",
+        enabled=progress,
+    )
+    wanted = set(todo)
+    splitter = _EpisodeSplitter(w, queries)
+    collector = None
+    try:
+        with workers_without_sigint():  # Ctrl-C reaches this process only
+            collector = _make_collector(cfg, makers, actor, queries, total, w, quiet)
+        for batch in collector:
+            for traj in splitter.episodes(batch):
+                index = seed_to_index.get(int(traj.get("episode_seed").reshape(-1)[0]))
+                if index in wanted:
+                    _write_episode(out, index, traj, store_meta)
+                    wanted.discard(index)
+                    bar.update(1)
+            if not wanted:
+                break
+    finally:
+        if collector is not None:
+            close_collector(collector)  # also its weight-sync schemes: see data/collectors.py
+        bar.close()
+    if wanted:
+        raise RuntimeError(
+            f"the collector stopped before episodes {sorted(wanted)} were complete; this is a bug"
         )
+
+
+def _make_collector(
+    cfg: CollectConfig,
+    makers: list[Any],
+    actor: Any,
+    queries: int,
+    total: int,
+    w: int,
+    quiet: dict[str, Any],
+) -> Any:
+    """The collector of ``w`` workers (``Collector``, ``MultiSyncCollector`` or Ray)."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    if cfg.backend == "ray":
+        return _ray_collector(makers, actor, queries, total, cfg.ray_address)
+    elif w == 1:
+        return Collector(makers[0], actor, frames_per_batch=queries, total_frames=total, **quiet)
     else:
         import multiprocessing as mp
 
@@ -530,40 +571,13 @@ def _collect(
 
         # The policy never changes during collection; atomic=True (TorchRL's coming default)
         # gives each worker its own copy of the weights and silences the FutureWarning.
-        collector = MultiSyncCollector(
+        return MultiSyncCollector(
             makers,
             actor,
             frames_per_batch=w * queries,
             total_frames=total,
             weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
             **quiet,
-        )
-    bar = progress_bar(
-        total=len(todo),
-        desc=f"collect {store_meta['task']}/{cfg.suite}",
-        unit="ep",
-        enabled=progress,
-    )
-    wanted = set(todo)
-    splitter = _EpisodeSplitter(w, queries)
-    try:
-        for batch in collector:
-            for traj in splitter.episodes(batch):
-                index = seed_to_index.get(int(traj.get("episode_seed").reshape(-1)[0]))
-                if index in wanted:
-                    _write_episode(out, index, traj, store_meta)
-                    wanted.discard(index)
-                    bar.update(1)
-            if not wanted:
-                break
-    finally:
-        from vlafail_rl.data.collectors import close_collector
-
-        close_collector(collector)  # also its weight-sync schemes: see data/collectors.py
-        bar.close()
-    if wanted:
-        raise RuntimeError(
-            f"the collector stopped before episodes {sorted(wanted)} were complete; this is a bug"
         )
 
 

@@ -29,7 +29,10 @@ state observations or physics reads):
 None of the visual, camera or background options touches physics or the state observation.
 
 Randomisation only touches the envs being reset (``env_idx``) and draws from ManiSkill's
-seeded torch RNG, so a seeded reset is deterministic. The mixin wraps the task's
+seeded torch RNG, so a seeded reset is deterministic. On the CPU simulator every reset
+rebuilds the scene (see :func:`vlafail_rl.envs.reset_with_fresh_contacts`), so the load hooks
+run once per episode: they must set values from the task's configuration, never scale what
+the previous load left (``x = config_x * scale``, not ``x *= scale``). The mixin wraps the task's
 ``_load_scene`` and ``_initialize_episode``; a task supplies small hooks:
 :meth:`_ood_primary` (the actor whose spawn defines the layout), :meth:`_ood_movers` (every
 actor moved with it), :meth:`_ood_bodies` (actors whose mass, friction and colour change),

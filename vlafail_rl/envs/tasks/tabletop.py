@@ -54,8 +54,11 @@ class VLAFailPickCube(OODMixin, PickCubeEnv):
     image_camera = WORKSPACE_CAMERA
 
     def _ood_before_load(self) -> None:
-        # PickCubeEnv.__init__ resets these from its config; apply our scale right before use.
-        self.cube_half_size = self.cube_half_size * self.ood_options["object_scale"]
+        # PickCubeEnv.__init__ sets the size from its config; scale that size at every load
+        # (every reset rebuilds the scene), never the already scaled one.
+        if not hasattr(self, "_config_half_size"):
+            self._config_half_size = self.cube_half_size
+        self.cube_half_size = self._config_half_size * self.ood_options["object_scale"]
 
     def _ood_primary(self):
         return self.cube
