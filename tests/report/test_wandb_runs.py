@@ -376,6 +376,21 @@ def test_a_rebuilt_report_is_a_run_of_the_same_group(pipeline):
     )
 
 
+def test_a_report_rebuilt_in_a_moved_run_folder_joins_the_runs_group(pipeline, tmp_path):
+    """The failure prevented: after the run folder was moved, `vlafail report` logged to a new
+    W&B group (the folder's new path) while the training and pipeline runs kept the old one."""
+    cfg, _, _ = pipeline
+    from vlafail_rl.pipeline.run import report_from_cache
+
+    moved = tmp_path / "moved" / cfg.run_dir.name
+    shutil.copytree(cfg.run_dir, moved)
+    report_from_cache(moved, None, moved / "again", figures=False)
+    groups = {r.group for r in group_runs(moved, wait=WAIT)}
+    assert groups == {str(cfg.run_dir.resolve())}, groups
+    jobs = [r.job_type for r in group_runs(moved, wait=WAIT)]
+    assert "pipeline" in jobs and "report" in jobs
+
+
 def test_a_checkpoint_from_outside_the_run_folder_is_logged_by_a_checkpoint_run(pipeline, tmp_path):
     cfg, _, _ = pipeline
     ckpt = tmp_path / "elsewhere" / "checkpoint"

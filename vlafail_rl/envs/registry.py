@@ -14,9 +14,9 @@ families. Physical perturbations (layout, object, scene) are task options of
 | ``slippery`` | object | object friction 0.1 (default 0.3) |
 | ``large`` | object | objects 1.25x larger (PickCube, PushCube, PullCube only) |
 | ``distractors`` | scene | three free cubes around the manipulated object |
-| ``obs-noise`` | actuation/sensing | Gaussian noise (std 0.01) on state observations |
-| ``action-noise`` | actuation/sensing | Gaussian noise (std 0.25, normalised units) on actions |
-| ``latency`` | actuation/sensing | actions applied 2 control steps late |
+| ``obs-noise`` | sensing | Gaussian noise (std 0.01) on state observations |
+| ``action-noise`` | actuation | Gaussian noise (std 0.25, normalised units) on actions |
+| ``latency`` | actuation | actions applied 2 control steps late |
 | ``recolor`` | visual | manipulated objects painted blue-green (``obs_mode="rgb"`` only) |
 | ``dim`` | visual | scene lighting at 35% (``obs_mode="rgb"`` only) |
 | ``camera-shift`` | camera | task camera moved by (0, 4, 3) cm (``obs_mode="rgb"`` only) |
@@ -191,7 +191,7 @@ _SUITES: dict[str, SuiteSpec] = dict(
                 task_kwargs={"num_distractors": 3},
             ),
             _suite(
-                "obs-noise", "actuation", "state observation noise std 0.01", obs_noise_std=0.01
+                "obs-noise", "sensing", "state observation noise std 0.01", obs_noise_std=0.01
             ),
             _suite(
                 "action-noise",
@@ -318,7 +318,7 @@ def register_suite(
     Args:
         name: the suite's name (``--suite name``).
         family: its failure family (``"layout"``, ``"object"``, ``"scene"``,
-            ``"actuation"``, ``"visual"``, ``"camera"``, ``"background"`` or your own; those
+            ``"sensing"``, ``"actuation"``, ``"visual"``, ``"camera"``, ``"background"`` or your own; those
             in :data:`IMAGE_ONLY_FAMILIES` are offered to image observations only).
         description: one line for ``vlafail suites`` and the report.
         task_kwargs: keyword arguments of the task class (e.g. ``{"mass_scale": 2.0}``).

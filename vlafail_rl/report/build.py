@@ -225,7 +225,16 @@ def _markdownish_to_html(text: str) -> str:
         rows = [[c.strip() for c in line.strip("|").split("|")] for line in lines]
         body = [r for r in rows[1:] if not all(set(c) <= {"-"} for c in r)]
         return Table("", rows[0], body).to_html()
-    if lines and all(line.startswith("- ") for line in lines):
-        items = "".join(f"<li>{html.escape(line[2:]).replace('`', '')}</li>" for line in lines)
-        return f"<ul>{items}</ul>"
+    if any(line.startswith("- ") for line in lines):  # lists, with any lines around them
+        out, items = [], []
+        for line in [*lines, ""]:
+            if line.startswith("- "):
+                items.append(f"<li>{html.escape(line[2:]).replace('`', '')}</li>")
+                continue
+            if items:
+                out.append(f"<ul>{''.join(items)}</ul>")
+                items = []
+            if line.strip():
+                out.append(f"<p>{html.escape(line)}</p>")
+        return "".join(out)
     return "".join(f"<p>{html.escape(p)}</p>" for p in text.split("\n\n"))

@@ -124,7 +124,35 @@ def run_labels(
     if not isinstance(preset, str) or not preset:
         preset = folder.name if folder.name in PRESETS else None
     tags = tuple(dict.fromkeys(t[:MAX_TAG] for t in [*tasks, *([preset] if preset else [])]))
-    return RunLabels(_group_name(str(folder)), preset or folder.name, preset, tags)
+    return RunLabels(_group_of(folder), preset or folder.name, preset, tags)
+
+
+GROUP_FILE = "wandb_group.txt"
+"""Where a run folder keeps its W&B group: named once, after the folder's first path, so that
+runs logged after the folder was moved or copied join the group of the runs before."""
+
+
+def _group_of(folder: Path) -> str:
+    """The folder's recorded W&B group; for a folder without one, its path (recorded when the
+    folder exists)."""
+    record = folder / GROUP_FILE
+    if record.is_file():
+        try:
+            name = record.read_text().strip()
+        except (OSError, UnicodeDecodeError):
+            name = ""
+        if name and len(name) <= MAX_GROUP and "\n" not in name:
+            return name
+        logger.warning("%s does not hold a W&B group name; using the folder's path", record)
+    name = _group_name(str(folder))
+    if folder.is_dir():
+        from vlafail_rl._io import atomic_write_text
+
+        try:
+            atomic_write_text(record, name + "\n")
+        except OSError as err:
+            logger.warning("cannot record the W&B group in %s: %s", record, err)
+    return name
 
 
 def _group_name(path: str) -> str:
