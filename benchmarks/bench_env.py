@@ -6,7 +6,8 @@
 2. Worker speed-up on this 2-core machine: ParallelEnv with 2 worker processes against one
    env, and TorchRL's MultiSyncCollector with 2 workers against a single-process Collector,
    all collecting chunked steps with random chunks.
-3. Reset cost: a ManiSkillEnv reset (which repeats the seeded reset after one physics step,
+3. Reset cost: a ManiSkillEnv reset (which rebuilds the scene, so that no episode depends on
+   the ones before, and repeats the seeded reset after one physics step,
    so that contacts are the new episode's) against a plain ManiSkill reset of the same env.
 
 Run: ``make bench`` or ``.venv/bin/python -m benchmarks.bench_env``.

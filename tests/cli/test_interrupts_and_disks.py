@@ -177,8 +177,10 @@ def test_fit_llmd_into_a_read_only_folder_fails_before_the_fit(ckpt, tmp_path):
     path, _ = ckpt
     with _tmpfs(tmp_path / "ro", "64k", read_only=True) as ro:
         proc = subprocess.run(
-            [str(VLAFAIL), "fit-llmd", "--ckpt", str(path), "--data", str(tmp_path / "none")]
-            + ["--out", str(ro / "stats.safetensors")],
+            [
+                *(str(VLAFAIL), "fit-llmd", "--ckpt", str(path), "--data", str(tmp_path)),
+                *("--out", str(ro / "stats.safetensors")),
+            ],
             capture_output=True,
             text=True,
         )

@@ -205,3 +205,99 @@ def test_replay_scoring_adds_baselines_equal_to_direct_calls(ckpt, tmp_path):
     assert "stac" in load_rollouts(out)[0].steps
     assert main(["score", "--rollouts", str(out), "--ckpt", str(path), "--detectors", "magic"]) == 2
     assert main(["score", "--rollouts", str(out), "--ckpt", str(path), "--detectors", "ace"]) == 2
+
+
+def _bound_thresholds(out, tmp_path):
+    """Thresholds as `vlafail calibrate` writes them, from a collection's own episodes (the
+    tiny untrained policy never succeeds, so all of them stand in for successes)."""
+    import dataclasses
+
+    from vlafail_rl.calibration import calibrate
+    from vlafail_rl.data.rollouts import threshold_binding
+
+    episodes = load_rollouts(out)
+    scores = {k: [e.steps[k].reshape(-1) for e in episodes] for k in ("llmd", "acc")}
+    ts = dataclasses.replace(
+        calibrate(scores, alpha=0.5), bound_to=threshold_binding(episodes[0].meta)
+    )
+    return ts.save(tmp_path / "thresholds.json")
+
+
+def test_collection_with_thresholds_runs_acc_as_calibrated_and_refuses_another_sampling(
+    ckpt, tmp_path
+):
+    """The failures prevented: thresholds calibrated with the demonstrations' v_min needed
+    `--v-min 0.010960051324` to be accepted, and thresholds of fixed-noise rollouts were
+    accepted for a fresh-noise collection (FAIL then alarmed on 5 of 16 successes, not 3)."""
+    path, stats = ckpt
+    calib = collect_rollouts(
+        CollectConfig(ckpt=path, stats=stats, episodes=2, out=tmp_path / "c", v_min=0.01096),
+        progress=False,
+    )
+    thresholds = _bound_thresholds(calib, tmp_path)
+    test = collect_rollouts(
+        CollectConfig(
+            ckpt=path, stats=stats, episodes=1, out=tmp_path / "t", seed=4, thresholds=thresholds
+        ),
+        progress=False,
+    )
+    (episode,) = load_rollouts(test)
+    assert json.loads(episode.meta["acc"])["v_min"] == 0.01096
+    offline = acc_scores(episode.steps["chunk_ee_pos"].double(), executed=8, v_min=0.01096)
+    torch.testing.assert_close(
+        episode.steps["acc"].squeeze(-1), offline.float(), rtol=1e-4, atol=1e-6
+    )
+    for change, match in (
+        ({"noise": "parallel"}, "noise='fixed', not 'parallel'"),
+        ({"protocol": "end-on-success"}, "protocol='fixed-horizon', not 'end-on-success'"),
+        ({"v_min": 0.001}, "v_min"),
+    ):
+        cfg = CollectConfig(
+            ckpt=path, stats=stats, episodes=1, out=tmp_path / "x", thresholds=thresholds, **change
+        )
+        with pytest.raises(ValueError, match=match):
+            collect_rollouts(cfg, progress=False)
+
+
+def test_collection_without_thresholds_takes_v_min_from_the_demonstrations(ckpt, tmp_path):
+    """One default for ACC's v_min: the demonstration rule wherever demonstrations exist."""
+    import numpy as np
+    from test_untrusted_datasets import _dataset  # tests/data is on sys.path (rootdir-less)
+
+    from vlafail_rl.data.demos import vmin_from_dataset
+
+    path, stats = ckpt
+    demos = _dataset(tmp_path / "demos")
+    ee = np.memmap(demos / "data" / "ee_pos.memmap", dtype=np.float32, mode="r+")
+    ee[:] = np.arange(ee.size, dtype=np.float32) * 1e-3  # every demo moves
+    ee.flush()
+    del ee
+    rule = vmin_from_dataset(demos, 16, 8)
+    out = collect_rollouts(
+        CollectConfig(ckpt=path, stats=stats, episodes=1, out=tmp_path / "r", demos=demos),
+        progress=False,
+    )
+    assert json.loads(load_rollouts(out)[0].meta["acc"])["v_min"] == rule
+
+
+def test_a_second_spelling_of_an_episode_index_is_ignored_not_shadowing(ckpt, tmp_path, caplog):
+    """The failure prevented: ep_0000001.safetensors silently shadowed ep_000001.safetensors."""
+    import shutil
+
+    from vlafail_rl.data.rollouts import episode_files, load_episode
+
+    path, stats = ckpt
+    out = collect_rollouts(
+        CollectConfig(ckpt=path, stats=stats, episodes=2, out=tmp_path / "r"), progress=False
+    )
+    shutil.copy(
+        out / "episodes" / "ep_000000.safetensors", out / "episodes" / "ep_0000001.safetensors"
+    )
+    files = episode_files(out)
+    assert {i: p.name for i, p in files.items()} == {
+        0: "ep_000000.safetensors",
+        1: "ep_000001.safetensors",
+    }
+    assert "ignoring" in caplog.text and "ep_0000001.safetensors" in caplog.text
+    with pytest.raises(ValueError, match="not an episode file name"):
+        load_episode(out / "episodes" / "ep_0000001.safetensors")

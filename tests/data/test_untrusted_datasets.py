@@ -121,3 +121,33 @@ def test_unexpected_or_missing_entries_are_refused(tmp_path):
     (path / "data" / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match=r"missing \['ee_quat'\]"):
         load_dataset(path)
+
+
+def test_a_dataset_with_nan_features_names_the_file_before_training(tmp_path):
+    """The failure prevented: NaN features gave an error naming no file, and `train` ran
+    with loss = nan until ManiSkill refused a NaN action."""
+    import numpy as np
+
+    path = _dataset(tmp_path / "ds")
+    obs = path / "data" / "obs.memmap"
+    values = np.memmap(obs, dtype=np.float32, mode="r+")
+    values[OBS * H + 2] = np.nan  # episode 1
+    values.flush()
+    del values
+    with pytest.raises(ValueError, match=r"obs\.memmap: 'obs' holds NaN or inf \(episode 1"):
+        load_dataset(path)
+
+
+def test_demo_lengths_outside_the_horizon_are_refused_naming_the_file(tmp_path):
+    import numpy as np
+
+    path = _dataset(tmp_path / "ds")
+    lengths = path / "data" / "demo_length.memmap"
+    meta = json.loads((path / "data" / "meta.json").read_text())
+    dtype = meta["demo_length"]["dtype"].replace("torch.", "")
+    values = np.memmap(lengths, dtype=dtype, mode="r+")
+    values[0] = 1_000_000_000
+    values.flush()
+    del values
+    with pytest.raises(ValueError, match=r"demo_length\.memmap: demo lengths must lie in \[1"):
+        load_dataset(path)

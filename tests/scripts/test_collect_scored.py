@@ -55,8 +55,10 @@ def test_collect_scored_alarms_at_about_the_calibrated_rate_on_the_id_suite(cali
     calibrated rate (10% of episodes)."""
     path, stats, thresholds = calibrated
     summary = load_script().main(
-        ["--ckpt", str(path), "--stats", str(stats), "--thresholds", str(thresholds)]
-        + ["--queries", "240", "--seed", "11"]
+        [
+            *("--ckpt", str(path), "--stats", str(stats), "--thresholds", str(thresholds)),
+            *("--queries", "240", "--seed", "11"),
+        ]
     )
     assert summary["queries"] == 240 and summary["episodes"] == 20
     assert summary["episodes_alarmed"] <= 5, summary  # binomial(20, <= 0.1): P(> 5) < 1%

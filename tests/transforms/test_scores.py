@@ -230,14 +230,12 @@ def test_monitor_refuses_llmd_statistics_other_than_its_thresholds(policy, stats
             FailureMonitor(bound_thresholds(stats)),
         ),
     )
-    with pytest.raises(ValueError, match="LLMD statistics .*calibrated with statistics"):
+    with pytest.raises(ValueError, match=r"LLMD statistics .*calibrated with statistics"):
         env.reset()
     env.close()
 
 
-def test_scored_transforms_match_the_thresholds_and_score_like_the_offline_functions(
-    policy, stats
-):
+def test_scored_transforms_match_the_thresholds_and_score_like_the_offline_functions(policy, stats):
     from vlafail_rl.transforms import scored_transforms
 
     ts = bound_thresholds(stats)
