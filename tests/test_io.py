@@ -16,6 +16,7 @@ from vlafail_rl._io import (
     LOCK_NAME,
     OutputBusyError,
     OutputLock,
+    atomic_write,
     atomic_write_text,
     check_output_dir,
     check_output_file,
@@ -198,3 +199,22 @@ def test_read_json_names_the_file(tmp_path):
         read_json(bad)
     with pytest.raises(FileNotFoundError, match="no policy config"):
         read_json(tmp_path / "missing.json", "policy config")
+
+
+def test_files_are_written_with_the_users_umask_not_0600(tmp_path):
+    """The failure prevented: episode files were written with mode 0600 (safetensors' own
+    temporary-file mode), so the other members of a lab could not read a shared run folder."""
+    import torch
+    from safetensors.torch import save_file
+
+    old = os.umask(0o022)
+    try:
+        path = atomic_write(
+            tmp_path / "ep.safetensors", lambda t: save_file({"x": torch.ones(2)}, str(t))
+        )
+        assert path.stat().st_mode & 0o777 == 0o644
+        os.umask(0o007)
+        path = atomic_write_text(tmp_path / "t.json", "{}")
+        assert path.stat().st_mode & 0o777 == 0o660
+    finally:
+        os.umask(old)

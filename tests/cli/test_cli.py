@@ -158,3 +158,13 @@ def test_renamed_flags_keep_working_with_a_deprecation_message(capsys):
     assert _renamed_flags(["train", "--ema", "0.9"]) == ["train", "--weight-ema", "0.9"]
     assert _renamed_flags(["collect", "--ema", "0.5"]) == ["collect", "--acc-ema", "0.5"]
     assert _renamed_flags(["evaluate", "--ema", "1"]) == ["evaluate", "--ema", "1"]  # untouched
+
+
+def test_evaluate_refuses_a_file_over_its_size_bound_naming_it(tmp_path, capsys):
+    """The failure prevented: a 200 MB junk file took about 680 MB of memory to refuse."""
+    junk = tmp_path / "junk.json"
+    junk.write_bytes(b"x" * 3_000_000)
+    assert main(["evaluate", "--scores", str(junk), "--max-mb", "1"]) == 2
+    assert f"{junk} is 3 MB, more than --max-mb 1" in capsys.readouterr().err
+    assert main(["evaluate", "--scores", str(junk)]) == 2  # under the bound: refused at once
+    assert f"{junk} is not a JSON object" in capsys.readouterr().err

@@ -71,3 +71,15 @@ def test_aims_report_met_and_not_met_honestly():
 def test_table_escapes_html():
     t = Table("a<b", ["x"], [["<script>"]])
     assert "<script>" not in t.to_html() and "&lt;script&gt;" in t.to_html()
+
+
+def test_a_list_after_a_heading_line_renders_as_a_list_in_the_html_report():
+    """The failure prevented: report.html rendered the "Aims checked" list (a line "Under
+    fixed-horizon:" then bullets) as one paragraph with inline dashes."""
+    from vlafail_rl.report.build import _markdownish_to_html
+
+    html = _markdownish_to_html("Under fixed-horizon:\n- LLMD catches `layout`\n- ACC adds none")
+    assert html == (
+        "<p>Under fixed-horizon:</p><ul><li>LLMD catches layout</li><li>ACC adds none</li></ul>"
+    )
+    assert _markdownish_to_html("one\n\ntwo") == "<p>one</p><p>two</p>"

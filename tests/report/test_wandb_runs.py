@@ -384,7 +384,8 @@ def test_a_report_rebuilt_in_a_moved_run_folder_joins_the_runs_group(pipeline, t
 
     moved = tmp_path / "moved" / cfg.run_dir.name
     shutil.copytree(cfg.run_dir, moved)
-    report_from_cache(moved, None, moved / "again", figures=False)
+    result = report_from_cache(moved, None, moved / "again", figures=False)
+    assert result["missing"] == []  # the run's own tasks, not every task of the package
     groups = {r.group for r in group_runs(moved, wait=WAIT)}
     assert groups == {str(cfg.run_dir.resolve())}, groups
     jobs = [r.job_type for r in group_runs(moved, wait=WAIT)]
