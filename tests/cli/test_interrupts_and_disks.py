@@ -27,20 +27,9 @@ VLAFAIL = Path(sys.executable).with_name("vlafail")
 def _collect_args(ckpt, out: Path, episodes: int, workers: int) -> list[str]:
     path, stats = ckpt
     return [
-        str(VLAFAIL),
-        "collect",
-        "--ckpt",
-        str(path),
-        "--stats",
-        str(stats),
-        "--episodes",
-        str(episodes),
-        "--workers",
-        str(workers),
-        "--out",
-        str(out),
-        "--v-min",
-        "0.01",
+        *(str(VLAFAIL), "collect", "--ckpt", str(path), "--stats", str(stats)),
+        *("--episodes", str(episodes), "--workers", str(workers), "--out", str(out)),
+        *("--v-min", "0.01"),
     ]
 
 
@@ -103,22 +92,18 @@ def test_a_plugin_that_raises_is_one_line_naming_it_and_plugins_load_from_the_wo
     (tmp_path / "broken_tasks.py").write_text("raise RuntimeError('my registration failed')\n")
     (tmp_path / "my_tasks.py").write_text("print('my_tasks imported')\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VLAFAIL_PLUGINS")}
-    bad = subprocess.run(
-        [str(VLAFAIL), "--plugin", "broken_tasks", "suites"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
+    bad, good = (
+        subprocess.run(
+            [str(VLAFAIL), "--plugin", module, "suites"],
+            cwd=tmp_path,
+            env=env,
+            capture_output=True,
+            text=True,
+        )
+        for module in ("broken_tasks", "my_tasks")
     )
     assert bad.returncode == 2 and "Traceback" not in bad.stderr
     assert "'broken_tasks' raised RuntimeError: my registration failed" in bad.stderr
-    good = subprocess.run(
-        [str(VLAFAIL), "--plugin", "my_tasks", "suites"],
-        cwd=tmp_path,
-        env=env,
-        capture_output=True,
-        text=True,
-    )
     assert good.returncode == 0, good.stderr
     assert "my_tasks imported" in good.stdout
 
