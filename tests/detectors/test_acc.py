@@ -58,7 +58,7 @@ def test_batched_leading_dimensions_equal_per_episode():
 def test_overlap_defaults_to_h_minus_r_and_alpha_zero_is_raw():
     chunks = torch.randn(6, 8, 3, dtype=torch.float64)
     torch.testing.assert_close(acc_scores(chunks, 3), acc_scores(chunks, 3, overlap=5))
-    raw = acc_scores(chunks, 3, alpha=0.0)
+    raw = acc_scores(chunks, 3, ema=0.0)
     expected = brute_force_acc(chunks.numpy(), 3, 5, 1e-3, 0.0, True)
     np.testing.assert_allclose(raw.numpy(), expected, rtol=1e-12)
     assert raw[0] == 0.0
@@ -93,19 +93,19 @@ def test_velocity_normalisation_closed_form():
     cur = torch.tensor([[0.0], [1.0], [2.0], [9.0], [9.0]], dtype=torch.float64)
     chunks = torch.stack([prev + 1.0, cur]).unsqueeze(0)  # prev[2:5] + 1 vs cur[0:3]
     chunks[0, 0, 2:] = cur[:3].squeeze(-1)[:, None] + 1.0
-    assert acc_scores(chunks, 2, alpha=0.0)[0, 1].item() == pytest.approx(0.5)
-    assert acc_scores(chunks, 2, alpha=0.0, velocity_norm=False)[0, 1].item() == pytest.approx(1.0)
+    assert acc_scores(chunks, 2, ema=0.0)[0, 1].item() == pytest.approx(0.5)
+    assert acc_scores(chunks, 2, ema=0.0, velocity_norm=False)[0, 1].item() == pytest.approx(1.0)
     # A stationary chunk is clamped at v_min.
     still = torch.zeros(2, 4, 1, dtype=torch.float64)
     still[0, 2:] = 0.01
-    assert acc_scores(still, 2, alpha=0.0, v_min=0.1)[1].item() == pytest.approx(0.1)
+    assert acc_scores(still, 2, ema=0.0, v_min=0.1)[1].item() == pytest.approx(0.1)
 
 
 @pytest.mark.parametrize("seed", range(5))
 def test_incremental_form_equals_batch_form_with_partial_resets(seed):
     rng = np.random.default_rng(seed)
     n_envs, h, r, d = 4, 6, 2, 3
-    cfg = ACCConfig(executed=r, overlap=3, v_min=1e-2, alpha=0.8)
+    cfg = ACCConfig(executed=r, overlap=3, v_min=1e-2, ema=0.8)
     # Each env runs episodes of different lengths back to back; resets are per env.
     lengths = [rng.integers(1, 6, size=4) for _ in range(n_envs)]
     episodes = [[torch.from_numpy(rng.normal(size=(int(n), h, d))) for n in ls] for ls in lengths]
@@ -147,8 +147,8 @@ def test_partial_reset_clears_only_masked_envs():
         ({"executed": 3, "overlap": 6}, r"O=6.*8 - 3 = 5"),
         ({"executed": 0}, "must be >= 1"),
         ({"executed": 2, "overlap": 0}, "overlap"),
-        ({"executed": 2, "alpha": 1.0}, r"\[0, 1\)"),
-        ({"executed": 2, "alpha": -0.1}, r"\[0, 1\)"),
+        ({"executed": 2, "ema": 1.0}, r"\[0, 1\)"),
+        ({"executed": 2, "ema": -0.1}, r"\[0, 1\)"),
         ({"executed": 2, "v_min": 0.0}, "v_min"),
     ],
 )
@@ -189,11 +189,11 @@ def test_debiased_start_is_the_weighted_mean_of_the_raw_scores(seed):
     for k in range(1, t_len):
         w = [(1 - alpha) * alpha ** (k - j) for j in range(1, k + 1)]
         want.append(sum(wj * raw[j] for wj, j in zip(w, range(1, k + 1), strict=True)) / sum(w))
-    got = acc_scores(torch.from_numpy(chunks), r, alpha=alpha, start="debiased")
+    got = acc_scores(torch.from_numpy(chunks), r, ema=alpha, start="debiased")
     np.testing.assert_allclose(got.numpy(), want, rtol=1e-12, atol=1e-15)
-    zero = acc_scores(torch.from_numpy(chunks), r, alpha=alpha)  # the default stays as written
+    zero = acc_scores(torch.from_numpy(chunks), r, ema=alpha)  # the default stays as written
     np.testing.assert_allclose(zero.numpy(), brute_force_acc(chunks, r, h - r, 1e-3, alpha, True))
-    cfg = ACCConfig(executed=r, alpha=alpha, start="debiased")
+    cfg = ACCConfig(executed=r, ema=alpha, start="debiased")
     state = ACCState.zeros(1, h, 3, dtype=torch.float64)
     step = [float(acc_step(state, torch.from_numpy(c)[None], cfg)[1]) for c in chunks]
     np.testing.assert_allclose(step, want, rtol=1e-12, atol=1e-15)
@@ -260,3 +260,17 @@ def test_vmin_rule_without_motion_says_so():
         vmin_from_demos(still, 16, 8)
     with pytest.raises(ValueError, match="quantile must lie in"):
         vmin_from_demos(still, 16, 8, quantile=2.0)
+
+
+def test_acc_scores_takes_ema_and_keeps_alpha_as_a_deprecated_alias():
+    """The public API names ACC's smoothing factor ``ema``; ``alpha=`` (the old name, which
+    now names the conformal level only) still works for one release, with a warning."""
+    t = torch.arange(40.0).reshape(40, 1).expand(40, 3) ** 1.5 * 1e-3
+    chunks = torch.stack([t[k : k + 8] for k in range(0, 32, 4)]).double()
+    ema = acc_scores(chunks, 4, None, 1e-3, 0.7)  # positional, as the API lists it
+    assert torch.equal(ema, acc_scores(chunks, 4, ema=0.7))
+    with pytest.warns(DeprecationWarning, match="use ema="):
+        old = acc_scores(chunks, 4, alpha=0.7)
+    assert torch.equal(old, ema)
+    with pytest.warns(DeprecationWarning, match="ACCConfig.ema"):
+        assert ACCConfig(executed=4, ema=0.7).alpha == 0.7

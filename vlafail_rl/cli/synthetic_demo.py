@@ -59,7 +59,7 @@ class SyntheticDemo:
 
         from vlafail_rl.detectors import ACCConfig, ACCState, acc_step
 
-        cfg = ACCConfig(executed=self.world.executed, v_min=self.v_min, alpha=self.acc_ema)
+        cfg = ACCConfig(executed=self.world.executed, v_min=self.v_min, ema=self.acc_ema)
         llmd, acc = [], []
         for feats, chunks in zip(roll.features, roll.chunks, strict=True):
             llmd.append(stats.score(feats).numpy())  # one batched call over the episode

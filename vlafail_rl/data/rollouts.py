@@ -314,7 +314,7 @@ def resolve_acc(cfg: CollectConfig, policy: Any) -> CollectConfig:
             "--demos with the policy's demonstrations for the rule the pipeline uses",
             v_min,
         )
-    ema = cfg.acc_ema if cfg.acc_ema is not None else bound.get("ema", default["alpha"])
+    ema = cfg.acc_ema if cfg.acc_ema is not None else bound.get("ema", default["ema"])
     start = cfg.acc_start if cfg.acc_start is not None else bound.get("start", default["start"])
     return replace(cfg, v_min=float(v_min), acc_ema=float(ema), acc_start=str(start))
 

@@ -8,10 +8,10 @@ step. With 1-based ``i``:
   ``velocity_norm=False``, the ablation);
 - ``raw^k = (1/D)(1/O) sum_d (1/v^k_d) sum_{i=1..O} |a^{k-1}_{R+i,d} - a^k_{i,d}|``,
   ``raw^0 = 0``;
-- ``s^0 = 0``, ``s^k = alpha s^{k-1} + (1 - alpha) raw^k`` (``alpha = 0.9``): the paper's
+- ``s^0 = 0``, ``s^k = ema s^{k-1} + (1 - ema) raw^k`` (``ema = 0.9``, the paper's alpha): the
   equation as written (``start="zero"``, the default). Started at 0, the average reaches only
-  ``1 - alpha^k`` of its level after ``k`` queries (72% after 12 queries at 0.9);
-  ``start="debiased"`` reports ``s^k / (1 - alpha^k)`` instead (``k >= 1``; 0 at ``k = 0``),
+  ``1 - ema^k`` of its level after ``k`` queries (72% after 12 queries at 0.9);
+  ``start="debiased"`` reports ``s^k / (1 - ema^k)`` instead (``k >= 1``; 0 at ``k = 0``),
   the weighted mean of ``raw^1 .. raw^k``.
 
 Two forms compute the same numbers: :func:`acc_scores` over whole episodes (batched over any
@@ -22,6 +22,7 @@ with explicit per-env state, for the online TorchRL transform. Binding definitio
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -48,19 +49,31 @@ class ACCConfig:
     Args:
         executed: R, actions executed per policy query (``1 <= R < H``).
         overlap: O, compared actions (``1 <= O <= H - R``); None means ``H - R``.
-        v_min: the velocity clamp (> 0 when ``velocity_norm``); 1e-3 by default.
-        alpha: EMA smoothing in ``[0, 1)``; 0 gives the raw scores.
+        v_min: the velocity clamp (> 0 when ``velocity_norm``); 1e-3 by default (the
+            pipeline's v_min comes from its demonstration rule).
+        ema: the smoothing factor in ``[0, 1)`` (the paper's alpha): the weight of the
+            previous smoothed score; 0 gives the raw scores.
         velocity_norm: divide by the clamped per-dimension range (the paper's ACC).
         start: ``"zero"`` (the EMA starts at 0, as the paper's equation) or ``"debiased"``
-            (divided by ``1 - alpha^k``).
+            (divided by ``1 - ema^k``).
     """
 
     executed: int
     overlap: int | None = None
     v_min: float = 1e-3
-    alpha: float = 0.9
+    ema: float = 0.9
     velocity_norm: bool = True
     start: str = "zero"
+
+    @property
+    def alpha(self) -> float:
+        """Deprecated name of :attr:`ema` (``alpha`` names the conformal level only)."""
+        warnings.warn(
+            "ACCConfig.alpha is deprecated and will be removed in 0.3; use ACCConfig.ema",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.ema
 
     def __post_init__(self) -> None:
         if isinstance(self.executed, bool) or not isinstance(self.executed, int):
@@ -69,8 +82,8 @@ class ACCConfig:
             raise ValueError(f"executed (R) must be >= 1, got {self.executed}")
         if self.overlap is not None and (not isinstance(self.overlap, int) or self.overlap < 1):
             raise ValueError(f"overlap (O) must be an int >= 1 or None, got {self.overlap!r}")
-        if not 0.0 <= self.alpha < 1.0:
-            raise ValueError(f"alpha must lie in [0, 1), got {self.alpha!r}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ValueError(f"ema (ACC's smoothing factor) must lie in [0, 1), got {self.ema!r}")
         if self.velocity_norm and not self.v_min > 0.0:
             raise ValueError(f"v_min must be > 0 with velocity normalisation, got {self.v_min!r}")
         if self.start not in EMA_STARTS:
@@ -118,9 +131,11 @@ def acc_scores(
     executed: int,
     overlap: int | None = None,
     v_min: float = 1e-3,
-    alpha: float = 0.9,
+    ema: float = 0.9,
     velocity_norm: bool = True,
     start: str = "zero",
+    *,
+    alpha: float | None = None,
 ) -> torch.Tensor:
     """Smoothed ACC scores of consecutive chunks of an episode.
 
@@ -129,17 +144,19 @@ def acc_scores(
             dimensions batch episodes or envs (T >= 1).
         executed: R, actions executed per step.
         overlap: O, compared actions; defaults to ``H - R``.
-        v_min: the velocity clamp.
-        alpha: EMA smoothing; 0 returns the raw scores.
+        v_min: the velocity clamp (this default is the function's only; the pipeline's
+            v_min comes from its demonstration rule).
+        ema: the smoothing factor (the paper's alpha); 0 returns the raw scores.
         velocity_norm: divide by the clamped per-dimension range of each chunk's overlap.
         start: ``"zero"`` (``s^0 = 0``, the default) or ``"debiased"`` (``s^k / (1 -
-            alpha^k)``).
+            ema^k)``).
+        alpha: deprecated name of ``ema`` (until 0.3).
 
     Returns:
         ``[..., T]`` scores, in the dtype of ``chunks``.
 
     Raises:
-        ValueError: on ``executed >= H``, ``overlap > H - executed``, a bad ``alpha`` or
+        ValueError: on ``executed >= H``, ``overlap > H - executed``, a bad ``ema`` or
             ``v_min``, non-floating or non-finite chunks, or a wrong shape.
 
     Example:
@@ -148,18 +165,25 @@ def acc_scores(
         >>> acc_scores(chunks, executed=2).tolist()
         [0.0, 0.0, 0.0, 0.0]
     """
-    cfg = ACCConfig(executed, overlap, v_min, alpha, velocity_norm, start)
+    if alpha is not None:
+        warnings.warn(
+            "acc_scores(alpha=...) is deprecated and will be removed in 0.3; use ema=",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        ema = alpha
+    cfg = ACCConfig(executed, overlap, v_min, ema, velocity_norm, start)
     raw = acc_raw(chunks, cfg)
-    if cfg.alpha == 0.0:
+    if cfg.ema == 0.0:
         return raw
     out = torch.empty_like(raw)
     prev = torch.zeros_like(raw[..., 0])
     for k in range(raw.shape[-1]):
-        prev = cfg.alpha * prev + (1.0 - cfg.alpha) * raw[..., k]
+        prev = cfg.ema * prev + (1.0 - cfg.ema) * raw[..., k]
         out[..., k] = prev
     if cfg.start == "debiased" and out.shape[-1] > 1:
         k = torch.arange(1, out.shape[-1], dtype=out.dtype, device=out.device)
-        out[..., 1:] = out[..., 1:] / (1.0 - cfg.alpha**k)
+        out[..., 1:] = out[..., 1:] / (1.0 - cfg.ema**k)
     return out
 
 
@@ -250,12 +274,12 @@ def acc_step(
     overlap = config.resolve_overlap(chunk.shape[-2])
     raw = _raw_pair(state.prev_chunk, chunk, config, overlap)
     raw = torch.where(state.has_prev, raw, torch.zeros_like(raw))
-    state.smoothed.mul_(config.alpha).add_(raw, alpha=1.0 - config.alpha)
+    state.smoothed.mul_(config.ema).add_(raw, alpha=1.0 - config.ema)
     state.prev_chunk.copy_(chunk)
     state.has_prev.fill_(True)
-    if config.start == "debiased" and config.alpha > 0.0:
-        # query k of the episode (0-based) is debiased by 1 - alpha^k; k = 0 scores 0 anyway
-        bias = 1.0 - torch.pow(torch.full_like(state.steps, config.alpha), state.steps)
+    if config.start == "debiased" and config.ema > 0.0:
+        # query k of the episode (0-based) is debiased by 1 - ema^k; k = 0 scores 0 anyway
+        bias = 1.0 - torch.pow(torch.full_like(state.steps, config.ema), state.steps)
         out = torch.where(state.steps > 0, state.smoothed / bias.clamp_min(1e-12), state.smoothed)
     else:
         out = state.smoothed.clone()

@@ -200,7 +200,7 @@ def _acc_live(ctx: LiveContext) -> Any:
     return ACCScore(
         executed=ctx.executed,
         v_min=s.get("v_min", 1e-3),
-        alpha=s.get("ema", 0.9),
+        ema=s.get("ema", 0.9),
         start=s.get("start", "zero"),
     )
 

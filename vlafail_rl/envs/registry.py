@@ -190,9 +190,7 @@ _SUITES: dict[str, SuiteSpec] = dict(
                 "three free cubes around the manipulated object",
                 task_kwargs={"num_distractors": 3},
             ),
-            _suite(
-                "obs-noise", "sensing", "state observation noise std 0.01", obs_noise_std=0.01
-            ),
+            _suite("obs-noise", "sensing", "state observation noise std 0.01", obs_noise_std=0.01),
             _suite(
                 "action-noise",
                 "actuation",
@@ -317,8 +315,8 @@ def register_suite(
 
     Args:
         name: the suite's name (``--suite name``).
-        family: its failure family (``"layout"``, ``"object"``, ``"scene"``,
-            ``"sensing"``, ``"actuation"``, ``"visual"``, ``"camera"``, ``"background"`` or your own; those
+        family: its failure family (``"layout"``, ``"object"``, ``"scene"``, ``"sensing"``,
+            ``"actuation"``, ``"visual"``, ``"camera"``, ``"background"`` or your own; those
             in :data:`IMAGE_ONLY_FAMILIES` are offered to image observations only).
         description: one line for ``vlafail suites`` and the report.
         task_kwargs: keyword arguments of the task class (e.g. ``{"mass_scale": 2.0}``).

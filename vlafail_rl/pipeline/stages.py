@@ -424,15 +424,13 @@ def _acc_variants(
     pos = chunk_ee_pos.double()
     horizon = pos.shape[-2]
     out = {
-        "acc_novnorm": acc_scores(pos, executed, alpha=cfg.acc.ema, velocity_norm=False),
+        "acc_novnorm": acc_scores(pos, executed, ema=cfg.acc.ema, velocity_norm=False),
     }
     for o in sorted(set(cfg.acc.overlaps)):
         if o < horizon - executed:
             out[f"acc_O{o}"] = acc_scores(pos, executed, o, v_min, cfg.acc.ema, start=cfg.acc.start)
     for g in grid:
-        out[g["name"]] = acc_scores(
-            pos, executed, v_min=g["v_min"], alpha=g["ema"], start=g["start"]
-        )
+        out[g["name"]] = acc_scores(pos, executed, v_min=g["v_min"], ema=g["ema"], start=g["start"])
     return out
 
 

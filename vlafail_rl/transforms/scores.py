@@ -151,9 +151,10 @@ class ACCScore(Transform):
 
     Args:
         executed: R, actions executed per query.
-        overlap, v_min, alpha, velocity_norm, start: as
+        overlap, v_min, ema, velocity_norm, start: as
             :func:`vlafail_rl.detectors.acc_scores` (``start="debiased"`` divides the EMA by
-            ``1 - alpha^k``; the default ``"zero"`` is the paper's equation).
+            ``1 - ema^k``; the default ``"zero"`` is the paper's equation); ``alpha`` is the
+            deprecated name of ``ema``.
         positions_key: the chunk's predicted absolute end-effector positions ``[*, H, 3]``.
         raw_key, score_key: output keys (``[*, 1]`` float; 0 at reset).
 
@@ -168,15 +169,26 @@ class ACCScore(Transform):
         executed: int,
         overlap: int | None = None,
         v_min: float = 1e-3,
-        alpha: float = 0.9,
+        ema: float = 0.9,
         velocity_norm: bool = True,
         positions_key: str = "chunk_ee_pos",
         raw_key: str = "acc_raw",
         score_key: str = "acc_score",
         start: str = "zero",
+        *,
+        alpha: float | None = None,
     ) -> None:
         super().__init__(in_keys=[positions_key], out_keys=[raw_key, score_key])
-        self.config = ACCConfig(executed, overlap, v_min, alpha, velocity_norm, start)
+        if alpha is not None:
+            import warnings
+
+            warnings.warn(
+                "ACCScore(alpha=...) is deprecated and will be removed in 0.3; use ema=",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            ema = alpha
+        self.config = ACCConfig(executed, overlap, v_min, ema, velocity_norm, start)
         self.positions_key = positions_key
         self.raw_key = raw_key
         self.score_key = score_key
@@ -187,7 +199,7 @@ class ACCScore(Transform):
     def settings(self) -> dict[str, Any]:
         """The settings scores depend on, named as a thresholds file's ``bound_to.acc``."""
         c = self.config
-        out: dict[str, Any] = {"executed": c.executed, "v_min": c.v_min, "ema": c.alpha}
+        out: dict[str, Any] = {"executed": c.executed, "v_min": c.v_min, "ema": c.ema}
         out["start"] = c.start
         if self.chunk_length is not None:
             out["chunk_length"] = self.chunk_length
@@ -465,7 +477,7 @@ def scored_transforms(
             executed=int(acc["executed"]),
             overlap=overlap,
             v_min=float(acc["v_min"]),
-            alpha=float(acc["ema"]),
+            ema=float(acc["ema"]),
             start=str(acc.get("start", "zero")),
         ),
         FailureMonitor(thresholds, **monitor_kwargs),
