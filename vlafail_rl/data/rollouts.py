@@ -413,15 +413,17 @@ def threshold_binding(episode_meta: dict[str, str]) -> dict[str, Any]:
     """What thresholds calibrated on a collection are valid for, from its episodes' metadata:
     the task, the checkpoint, the LLMD statistics, the ACC settings, the sampling mode and
     the episode protocol."""
+    from vlafail_rl.calibration.conformal import LATER_BINDINGS
+
     try:
-        return {
-            "task": episode_meta["task"],
+        binding = {
             "checkpoint": episode_meta["fingerprint"],
             "llmd_stats": episode_meta["llmd_stats"],
             "acc": json.loads(episode_meta["acc"]),
-            "noise": episode_meta["noise"],
-            "protocol": episode_meta["protocol"],
         }
+        # recorded by every collection of this version; absent from some older ones
+        binding.update({k: episode_meta[k] for k in LATER_BINDINGS if k in episode_meta})
+        return binding
     except (KeyError, json.JSONDecodeError) as err:
         raise ValueError(
             f"the episode metadata lacks what thresholds are bound to ({err}); recollect "
