@@ -113,3 +113,44 @@ def test_pure_math_layers_import_no_env_torchrl_or_simulator():
             # factories in the detector registry import the transforms lazily, at call time
             if path.name != "registry.py":
                 assert internal == set(), (path, internal)
+
+
+LAYERS = (
+    ("", "_io", "_lazy", "_numerics", "_progress", "_validation"),
+    ("detectors", "calibration", "metrics"),  # pure math: torch and numpy only
+    ("envs", "policies"),
+    ("transforms",),
+    ("data",),
+    ("report",),  # tables, figures and W&B logging: below the trainer that logs with it
+    ("training",),
+    ("pipeline",),
+    ("cli",),
+)
+"""The package's layers, lowest first: a module imports only from its own layer or below."""
+
+KNOWN_UPWARD = {
+    # issue 22, still open: the live detectors' transform factories sit in the registry,
+    # and the second policy's file holds its trainer
+    ("vlafail_rl.detectors.registry", "vlafail_rl.transforms"),
+    ("vlafail_rl.policies.mlp_flow", "vlafail_rl.data.demos"),
+    ("vlafail_rl.policies.mlp_flow", "vlafail_rl.training.data"),
+}
+
+
+def _layer(module: str) -> int:
+    parts = module.split(".")
+    top = parts[1] if len(parts) > 1 else ""
+    for rank, names in enumerate(LAYERS):
+        if top in names:
+            return rank
+    raise AssertionError(f"{module} lies in no layer of tests/test_layout.py's LAYERS")
+
+
+def test_no_import_runs_back_up_the_layers():
+    upward = {(m, t) for m, ts in _graph().items() for t in ts if _layer(t) > _layer(m)}
+    new = sorted(upward - KNOWN_UPWARD)
+    assert not new, "imports that run back up the layers: " + ", ".join(
+        f"{a} -> {b}" for a, b in new
+    )
+    fixed = sorted(KNOWN_UPWARD - upward)
+    assert not fixed, f"fixed, so remove them from KNOWN_UPWARD: {fixed}"

@@ -94,7 +94,7 @@ def test_thresholds_file_round_trip(tmp_path):
     path = ts.save(tmp_path / "thresholds.json", allow_infinite=True)
     doc = json.loads(path.read_text())
     assert doc["alpha"] == 0.5 and doc["n"] == 2 and doc["version"] == 1
-    assert doc["fail"]["members"] == ["llmd", "acc"]
+    assert doc["fail"]["members"] == ["acc", "llmd"]  # the registry's FAIL members, in table order
     assert doc["detectors"]["llmd"]["threshold"] is None  # k* = 3 > n = 2: inf
     with pytest.raises(ValueError, match="is infinite, so it never alarms: 2 calibration"):
         ThresholdSet.load(path)

@@ -74,12 +74,31 @@ def test_rank_fusion_rejects_mismatched_episodes():
         rank_fusion([[1.0, math.nan]], [[1.0, 2.0]])
 
 
-def test_or_alarm_is_strict_or():
+def test_or_alarm_is_strict_or_for_tensors_and_arrays_and_any_number_of_members():
     acc = torch.tensor([0.5, 0.6, 0.1, 0.1])
     llmd = torch.tensor([1.0, 1.0, 2.0, 1.5])
-    assert or_alarm(acc, llmd, 0.5, 1.5).tolist() == [False, True, True, False]
+    assert or_alarm([acc, llmd], [0.5, 1.5]).tolist() == [False, True, True, False]
+    assert or_alarm([acc.numpy(), llmd.numpy()], [0.5, 1.5]).tolist() == [False, True, True, False]
+    third = torch.tensor([9.0, 0.0, 0.0, 0.0])
+    assert or_alarm([acc, llmd, third], [0.5, 1.5, 8.0]).tolist() == [True, True, True, False]
     with pytest.raises(ValueError, match="differ"):
-        or_alarm(acc, llmd[:2], 0.5, 1.5)
+        or_alarm([acc, llmd[:2]], [0.5, 1.5])
+    with pytest.raises(ValueError, match="one threshold per member"):
+        or_alarm([acc, llmd], [0.5])
+
+
+def test_fail_alarm_is_one_definition_in_the_transform_the_metrics_and_the_readings():
+    """The live monitor, the thresholded metrics and the report read FAIL's alarm from
+    or_alarm: its per-episode indicator equals the brute-force OR on random scores."""
+    from vlafail_rl.metrics.summary import fail_alarm_indicator
+
+    rng = np.random.default_rng(0)
+    acc = [rng.random(n) for n in (3, 7, 5)]
+    llmd = [rng.random(n) * 10 for n in (3, 7, 5)]
+    got = fail_alarm_indicator([acc, llmd], [0.7, 6.0])
+    for a, b, g in zip(acc, llmd, got, strict=True):
+        brute = [float(x > 0.7 or y > 6.0) for x, y in zip(a, b, strict=True)]
+        assert g.tolist() == brute
 
 
 # -------------------------------------------------------------------------------- ACE

@@ -365,7 +365,7 @@ def _check_threshold(
 def calibrate(
     calibration_scores: Mapping[str, Any],
     alpha: float = 0.05,
-    fail_members: tuple[str, ...] | None = ("llmd", "acc"),
+    fail_members: tuple[str, ...] | Literal["registry"] | None = "registry",
     alpha_split: Literal["none", "bonferroni"] = "none",
 ) -> ThresholdSet:
     """Calibrates every detector on the same successful calibration episodes.
@@ -373,8 +373,9 @@ def calibrate(
     Args:
         calibration_scores: detector name -> per-episode scores of the calibration episodes.
         alpha: the target false-alarm rate.
-        fail_members: the detectors FAIL OR-s together (None or empty: no FAIL). Each must be
-            among ``calibration_scores``.
+        fail_members: the detectors FAIL OR-s together: ``"registry"`` (the default) takes
+            the detector registry's FAIL members; None or empty: no FAIL. Each must be among
+            ``calibration_scores``.
         alpha_split: ``"none"`` (the paper) or ``"bonferroni"``: FAIL's members get
             ``alpha / len(fail_members)`` each, bounding FAIL's false-alarm rate by ``alpha``;
             detectors outside FAIL keep ``alpha``.
@@ -389,6 +390,10 @@ def calibrate(
         raise ValueError(f"alpha_split must be 'none' or 'bonferroni', got {alpha_split!r}")
     if not calibration_scores:
         raise ValueError("calibration_scores names no detector")
+    if fail_members == "registry":
+        from vlafail_rl.detectors.registry import fail_members as registered
+
+        fail_members = registered()
     members = tuple(fail_members or ())
     missing = sorted(set(members) - set(calibration_scores))
     if missing:

@@ -1,7 +1,8 @@
 """FAIL: combining LLMD and ACC.
 
-- Online, with calibrated thresholds: the OR rule, alarm at step ``k`` when
-  ``s_ACC^k > tau_ACC`` or ``s_LLMD^k > tau_LLMD`` (:func:`or_alarm`).
+- Online, with calibrated thresholds: the OR rule, alarm at step ``k`` when any member's
+  score is strictly above its threshold, ``s_ACC^k > tau_ACC`` or ``s_LLMD^k > tau_LLMD``
+  (:func:`or_alarm`).
 - Threshold-free, for AUCPR/AUCPDT: rank fusion. Each detector's scores are mapped to their
   empirical CDF over all steps of all episodes of the evaluation set,
   ``r_X(v) = #{pooled X scores <= v} / #{pooled X scores}``, and the FAIL score of a step is
@@ -14,10 +15,10 @@ Binding definition: ``docs/method.md``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
 from vlafail_rl._validation import as_episode_scores
 
@@ -71,17 +72,36 @@ def rank_fusion(scores_a: Any, scores_b: Any, *more: Any) -> list[np.ndarray]:
     return [np.maximum.reduce([r[e] for r in ranks]) for e in range(len(ref))]
 
 
-def or_alarm(
-    acc: torch.Tensor, llmd: torch.Tensor, tau_acc: float, tau_llmd: float
-) -> torch.Tensor:
-    """FAIL's calibrated per-step alarm: ``acc > tau_acc or llmd > tau_llmd`` (elementwise).
+def or_alarm(scores: Sequence[Any], thresholds: Sequence[float]) -> Any:
+    """FAIL's calibrated alarm, elementwise: any member's score strictly above its threshold.
+
+    The one definition of FAIL's alarm: the live :class:`~vlafail_rl.transforms.FailureMonitor`
+    (torch, per step of a batch of envs), the thresholded metrics and the report's readings
+    (numpy, per episode) all call it.
+
+    Args:
+        scores: one array per FAIL member (torch tensors or numpy arrays of one shape).
+        thresholds: the members' thresholds, in the same order.
+
+    Returns:
+        A boolean array of that shape and kind.
 
     Example:
-        >>> or_alarm(torch.tensor([0.1, 0.9]), torch.tensor([5.0, 1.0]), 0.5, 4.0).tolist()
+        >>> import torch
+        >>> or_alarm([torch.tensor([0.1, 0.9]), torch.tensor([5.0, 1.0])], [0.5, 4.0]).tolist()
         [True, True]
+        >>> or_alarm([np.array([0.1, 0.2])], [0.5]).tolist()
+        [False, False]
     """
-    if acc.shape != llmd.shape:
+    if len(scores) != len(thresholds) or not scores:
         raise ValueError(
-            f"ACC scores {tuple(acc.shape)} and LLMD scores {tuple(llmd.shape)} differ"
+            f"or_alarm needs one threshold per member score, got {len(scores)} scores and "
+            f"{len(thresholds)} thresholds"
         )
-    return (acc > tau_acc) | (llmd > tau_llmd)
+    shapes = {tuple(s.shape) for s in scores}
+    if len(shapes) > 1:
+        raise ValueError(f"FAIL's member scores differ in shape: {sorted(shapes)}")
+    alarm = scores[0] > thresholds[0]
+    for s, tau in zip(scores[1:], thresholds[1:], strict=True):
+        alarm = alarm | (s > tau)
+    return alarm

@@ -39,18 +39,18 @@ COLUMN_TITLES = {
 def fail_alarm_indicator(
     member_scores: Sequence[Any], thresholds: Sequence[float]
 ) -> list[np.ndarray]:
-    """Per-step 0/1 indicator of FAIL's OR alarm (any member strictly above its threshold).
+    """Per-step 0/1 indicator of FAIL's OR alarm (:func:`vlafail_rl.detectors.or_alarm`),
+    per episode.
 
     Thresholding the indicator at 0.5 reproduces FAIL's calibrated alarm exactly.
     """
+    from vlafail_rl.detectors.fusion import or_alarm
+
     members = [as_episode_scores(s, f"member {i}") for i, s in enumerate(member_scores)]
-    out = []
-    for e in range(len(members[0])):
-        alarm = np.zeros(members[0][e].size, dtype=bool)
-        for m, tau in zip(members, thresholds, strict=True):
-            alarm |= m[e] > tau
-        out.append(alarm.astype(np.float64))
-    return out
+    return [
+        or_alarm([m[e] for m in members], thresholds).astype(np.float64)
+        for e in range(len(members[0]))
+    ]
 
 
 def evaluate_detectors(
@@ -58,7 +58,7 @@ def evaluate_detectors(
     failed: Any,
     thresholds: Mapping[str, float] | None = None,
     fail_scores: Any | None = None,
-    fail_members: Sequence[str] = ("llmd", "acc"),
+    fail_members: Sequence[str] | None = None,
 ) -> dict[str, dict[str, float]]:
     """Every metric of every detector.
 
@@ -68,11 +68,16 @@ def evaluate_detectors(
         thresholds: detector name -> calibrated threshold; without it only the threshold-free
             metrics are computed. FAIL's row uses the thresholds of ``fail_members``.
         fail_scores: FAIL's threshold-free scores (the rank fusion); adds a ``fail`` row.
-        fail_members: the detectors OR-ed by FAIL's calibrated alarm.
+        fail_members: the detectors OR-ed by FAIL's calibrated alarm (default: the
+            registry's FAIL members).
 
     Returns:
         detector name -> metric name -> value.
     """
+    if fail_members is None:
+        from vlafail_rl.detectors.registry import fail_members as registered
+
+        fail_members = registered()
     rows: dict[str, dict[str, float]] = {}
     for name, s in scores.items():
         row = {"aucpr": aucpr(s, failed), "aucpdt": aucpdt(s, failed)}

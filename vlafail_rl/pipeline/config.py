@@ -28,6 +28,7 @@ __all__ = [
     "PipelineConfig",
     "TrainSettings",
     "preset",
+    "preset_of",
 ]
 
 BASELINE_NAMES = ("ace", "stac", "diff")
@@ -361,6 +362,13 @@ PRESETS: dict[str, PipelineConfig] = {
         calibration=CalibrationSettings(sizes=(20, 100)),
     ),
 }
+
+
+def preset_of(run_dir: str | Path) -> str | None:
+    """The preset a run folder is named after (``runs/pipeline/quick`` -> ``"quick"``), for
+    its W&B labels; None for a folder of another name."""
+    name = Path(run_dir).resolve().name
+    return name if name in PRESETS else None
 
 
 def preset(name: str, **overrides: Any) -> PipelineConfig:

@@ -147,14 +147,16 @@ def per_suite_recall(
         suite -> detector -> ``{"failures", "recall", "detection_time", "false_alarm"}``
         (NaN where the suite has no failure, or no detected one, or no success).
     """
+    from vlafail_rl.metrics.summary import fail_alarm_indicator
     from vlafail_rl.metrics.thresholded import first_alarm_steps
 
     names = [d for d in thresholds if d in view.test]
     first = {d: first_alarm_steps(view.test[d], float(thresholds[d])) for d in names}
     if all(m in first for m in members):
-        stacked = np.stack([first[m] for m in members])
-        hit = np.where(stacked >= 0, stacked, np.iinfo(np.int64).max).min(0)
-        first["fail"] = np.where(hit == np.iinfo(np.int64).max, -1, hit)
+        alarm = fail_alarm_indicator(
+            [view.test[m] for m in members], [float(thresholds[m]) for m in members]
+        )
+        first["fail"] = first_alarm_steps(alarm, 0.5)
     lengths = np.array([len(s) for s in next(iter(view.test.values()))], dtype=np.float64)
     suites = np.array(view.suites)
     out: dict[str, dict[str, dict[str, float]]] = {}

@@ -20,7 +20,7 @@ from typing import Any
 
 from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, json_dumps, read_json
 from vlafail_rl.pipeline.cache import StageCache, stage_hook, stage_result
-from vlafail_rl.pipeline.config import PipelineConfig
+from vlafail_rl.pipeline.config import PipelineConfig, preset_of
 from vlafail_rl.pipeline.stages import run_task
 from vlafail_rl.pipeline.timing import stage_seconds, stage_times_section
 
@@ -85,7 +85,8 @@ def _run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
     if cfg.wandb_mode != "disabled":
         from vlafail_rl.report.dashboard import WandbRun
 
-        wb = WandbRun(cfg.run_dir, cfg.to_dict(), cfg.tasks, "pipeline", cfg.wandb_mode)
+        config = {**cfg.to_dict(), "preset": preset_of(cfg.run_dir)}
+        wb = WandbRun(cfg.run_dir, config, cfg.tasks, "pipeline", cfg.wandb_mode)
     try:
         with stage_hook(None if wb is None else wb.on_stage):
             runs, report, events = _stages(cfg)
@@ -285,7 +286,8 @@ def _report_from_cache(
         from vlafail_rl.report.dashboard import log_report_run
 
         try:
-            sync = log_report_run(run_dir, config, runs, report, mode)
+            labelled = {**config, "preset": config.get("preset") or preset_of(run_dir)}
+            sync = log_report_run(run_dir, labelled, runs, report, mode)
         except Exception:
             logger.exception("W&B: logging the rebuilt report failed")
         if sync:

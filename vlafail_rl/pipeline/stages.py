@@ -154,9 +154,11 @@ def _train_stage(
         inputs["encoder_steps"] = cfg.train.encoder_steps
 
     def make(d: Path) -> dict[str, Any]:
+        from vlafail_rl.pipeline.config import preset_of
         from vlafail_rl.report.dashboard import run_labels
 
-        labels = run_labels(cfg.run_dir, cfg.tasks)  # the W&B group of every run of run_dir
+        # the W&B group of every run of run_dir
+        labels = run_labels(cfg.run_dir, cfg.tasks, {"preset": preset_of(cfg.run_dir)})
         summary = train(
             TrainConfig(
                 task=task,

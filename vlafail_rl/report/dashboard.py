@@ -109,20 +109,19 @@ def run_labels(
 ) -> RunLabels:
     """The labels of a run folder's W&B runs.
 
-    The preset is ``config["preset"]`` when given, else the folder's name when it names a
-    preset (``runs/pipeline/quick``), else unknown.
+    The preset is ``config["preset"]`` when the caller knows it (the pipeline passes
+    :func:`vlafail_rl.pipeline.config.preset_of`), else unknown; the label is then the folder's
+    name.
 
     Example:
-        >>> labels = run_labels("/runs/pipeline/quick", ["PickCube"])
+        >>> labels = run_labels("/runs/pipeline/quick", ["PickCube"], {"preset": "quick"})
         >>> labels.name("train", "PickCube"), labels.tags
         ('train-PickCube-quick', ('PickCube', 'quick'))
     """
-    from vlafail_rl.pipeline.config import PRESETS
-
     folder = Path(run_dir).resolve()
     preset = (config or {}).get("preset")
     if not isinstance(preset, str) or not preset:
-        preset = folder.name if folder.name in PRESETS else None
+        preset = None
     tags = tuple(dict.fromkeys(t[:MAX_TAG] for t in [*tasks, *([preset] if preset else [])]))
     return RunLabels(_group_of(folder), preset or folder.name, preset, tags)
 

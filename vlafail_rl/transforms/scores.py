@@ -33,7 +33,7 @@ from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs.transforms import Compose, Transform
 
 from vlafail_rl.calibration import ThresholdSet
-from vlafail_rl.detectors import ACCConfig, ACCState, LLMDStatistics, acc_step
+from vlafail_rl.detectors import ACCConfig, ACCState, LLMDStatistics, acc_step, or_alarm
 
 __all__ = ["ACCScore", "FailureMonitor", "LLMDScore", "scored_transforms"]
 
@@ -277,7 +277,7 @@ class FailureMonitor(Transform):
         >>> from vlafail_rl.calibration import calibrate
         >>> ts = calibrate({"llmd": [[1.0], [2.0]], "acc": [[0.1], [0.2]]}, alpha=0.5)
         >>> FailureMonitor(ts).detectors
-        ('llmd', 'acc')
+        ('acc', 'llmd')
     """
 
     def __init__(
@@ -387,14 +387,15 @@ class FailureMonitor(Transform):
         if len(self._checked) < 2:
             self._check_stack()
         n = max(1, next_tensordict.batch_size.numel())
-        alarm = torch.zeros(n, dtype=torch.bool, device=next_tensordict.device)
-        for name, key in self.score_keys.items():
+        scores = []
+        for key in self.score_keys.values():
             score = next_tensordict.get(key, None)
             if score is None:
                 raise ValueError(
                     f"FailureMonitor needs {key!r}; place its score transform before it"
                 )
-            alarm |= score.reshape(n) > self.taus[name]
+            scores.append(score.reshape(n))
+        alarm = or_alarm(scores, [self.taus[name] for name in self.score_keys])
         if self._latched is None or self._latched.numel() != n:
             self._init_state(n, next_tensordict.device)
         new = alarm & ~self._latched

@@ -7,12 +7,12 @@ initialised, trained on the first 90 demos of an RGB PickCube dataset to predict
 flushed), then the mean error at the first frame (cube on the table, arm at rest), on those 90
 demos and on the 10 held out, every 500 steps.
 
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python scripts/probe_pretrain_encoder.py DATA [STEPS]``
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python experiments/probe_pretrain_encoder.py DATA [STEPS]``
 (DATA: an RGB demo dataset at 64 x 64 with ``object_pos``; STEPS default 1500; about 5 min
 on one thread). Measured 2026-12-15 at 1500 steps, first-frame error x / y, with the spread of
 the predictions (the cubes' own spread is about 5.4 cm; docs/envs.md):
 
-- workspace camera (``runs/probes/camera_zoom/demos``, from ``scripts/probe_camera_zoom.py``):
+- workspace camera (``runs/probes/camera_zoom/demos``, from ``experiments/probe_camera_zoom.py``):
   training demos 0.44 / 0.25 cm, held out 0.75 / 0.65 cm (spread 5.3 / 7.0 cm);
 - ManiSkill's camera (``runs/probes/rgb-quick-maniskill-camera/PickCube/demos/dataset``: the
   100 demos of ``vlafail pipeline rgb-quick``

@@ -1,9 +1,9 @@
 """Experiment (issue 13): does a camera that sees the cube bigger let the image policy learn
 PickCube?
 
-Run: ``OMP_NUM_THREADS=1 .venv/bin/python scripts/probe_camera_zoom.py [OUT]`` (default
+Run: ``OMP_NUM_THREADS=1 .venv/bin/python experiments/probe_camera_zoom.py [OUT]`` (default
 ``runs/probes/camera_zoom``; about 1 h on 2 cores beside other jobs). Measured 2026-12-15:
-0/20 ID successes; see docs/envs.md ("Image policies do not yet learn PickCube here").
+0/20 ID successes; see docs/envs.md, section "RGB observations" (the image-encoder table).
 
 Same recipe as the rgb-quick rows of docs/envs.md (100 demos, 64x64, 2500 steps, default image
 encoder: spatial softmax + object head), with only the camera changed: ManiSkill's base_camera
