@@ -129,9 +129,7 @@ LAYERS = (
 """The package's layers, lowest first: a module imports only from its own layer or below."""
 
 KNOWN_UPWARD = {
-    # issue 22, still open: the live detectors' transform factories sit in the registry,
-    # and the second policy's file holds its trainer
-    ("vlafail_rl.detectors.registry", "vlafail_rl.transforms"),
+    # issue 22, still open: the second policy's file holds its trainer
     ("vlafail_rl.policies.mlp_flow", "vlafail_rl.data.demos"),
     ("vlafail_rl.policies.mlp_flow", "vlafail_rl.training.data"),
 }

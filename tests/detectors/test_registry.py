@@ -118,3 +118,21 @@ def test_toy_detector_reaches_collection_calibration_evaluation_and_report(toy, 
     assert header == ["Task", "ACC", "Span", "LLMD", "FAIL"]
     rows = threshold_tables([doc], 0.5)[0].rows
     assert [r[0] for r in rows] == ["ACC", "Span", "LLMD", "FAIL"]
+
+
+def test_the_registry_names_live_transforms_by_import_path_and_refuses_bad_ones():
+    """The pure registry imports no TorchRL: the built-in live detectors name their transform
+    factories by import path, resolved when a collection env is built."""
+    from vlafail_rl.detectors import LiveContext, get_detector
+    from vlafail_rl.detectors.registry import Detector
+    from vlafail_rl.transforms import ACCScore
+
+    acc = get_detector("acc")
+    assert acc.make_live == "vlafail_rl.transforms.live:acc_transform"
+    t = acc.live_transform(LiveContext(8, 16, None, {"v_min": 0.02, "ema": 0.8}))
+    assert isinstance(t, ACCScore) and (t.config.v_min, t.config.ema) == (0.02, 0.8)
+    with pytest.raises(ValueError, match="'package.module:function'"):
+        Detector("bad", "Bad", "live", live_key="bad_score", make_live="no_colon")
+    missing = Detector("gone", "Gone", "live", live_key="g", make_live="vlafail_rl.transforms:nope")
+    with pytest.raises(ValueError, match="names no function"):
+        missing.live_transform(LiveContext(8, 16))

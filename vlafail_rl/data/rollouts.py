@@ -119,7 +119,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     ctx = LiveContext(c["R"], c["H"], stats, c["acc"])
     # The live detectors travel with the config (a worker process has only the built-ins
     # registered); FAIL's alarm follows them.
-    transforms = [d.make_live(ctx) for d in c["live"]]
+    transforms = [d.live_transform(ctx) for d in c["live"]]
     thresholds: ThresholdSet | None = c["thresholds"]
     if thresholds is not None:
         transforms.append(FailureMonitor(thresholds, detectors=c["fail_members"]))

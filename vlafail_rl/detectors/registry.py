@@ -8,7 +8,7 @@ live one, its TorchRL transform) plus one :func:`register_detector` call::
     register_detector(Detector(
         name="jerk", title="Jerk", kind="live", live_key="jerk_score",
         make_live=make_jerk_score,  # def make_jerk_score(ctx): return JerkScore(ctx.executed)
-    ))
+    ))  # or make_live="my_package.jerk:make_jerk_score" (imported when collection needs it)
 
 Kinds:
 
@@ -75,7 +75,10 @@ class Detector:
         calibrated: gets a conformal threshold (rows in the threshold tables).
         fail_member: one of the detectors FAIL combines.
         live_key: for live detectors, the key its transform writes in a step's ``next``.
-        make_live: for live detectors, ``LiveContext -> TorchRL transform``.
+        make_live: for live detectors, ``LiveContext -> TorchRL transform``, or its import
+            path ``"package.module:function"`` (resolved when a collection env is built, so
+            that this pure layer never imports TorchRL; the built-ins name
+            :mod:`vlafail_rl.transforms.live`).
         replay: for replay detectors, ``ReplayContext -> [T] scores`` (see
             :mod:`vlafail_rl.data.replay`).
         control: for controls, ``(length, horizon_queries) -> [length] scores``.
@@ -92,7 +95,7 @@ class Detector:
     calibrated: bool = True
     fail_member: bool = False
     live_key: str | None = None
-    make_live: Callable[[LiveContext], Any] | None = None
+    make_live: Callable[[LiveContext], Any] | str | None = None
     replay: Callable[[Any], Any] | None = None
     control: Callable[[int, int], Any] | None = None
     uses_samples: bool = False
@@ -106,10 +109,38 @@ class Detector:
             raise ValueError(f"detector kind must be one of {_KINDS}, got {self.kind!r}")
         if self.kind == "live" and (self.live_key is None or self.make_live is None):
             raise ValueError(f"live detector {self.name!r} needs live_key and make_live")
+        if isinstance(self.make_live, str) and ":" not in self.make_live:
+            raise ValueError(
+                f"live detector {self.name!r}: make_live as a string names "
+                f"'package.module:function', got {self.make_live!r}"
+            )
         if self.kind == "replay" and self.replay is None:
             raise ValueError(f"replay detector {self.name!r} needs a replay function")
         if self.kind == "control" and self.control is None:
             raise ValueError(f"control {self.name!r} needs a control function")
+
+    def live_transform(self, ctx: LiveContext) -> Any:
+        """The TorchRL transform of a live detector, built by ``make_live``.
+
+        Raises:
+            ValueError: for a detector that is not live, or a ``make_live`` path that does
+                not name a function.
+        """
+        make = self.make_live
+        if self.kind != "live" or make is None:
+            raise ValueError(f"detector {self.name!r} is not a live detector")
+        if isinstance(make, str):
+            import importlib
+
+            module, _, attr = make.partition(":")
+            try:
+                make = getattr(importlib.import_module(module), attr)
+            except (ImportError, AttributeError) as err:
+                raise ValueError(
+                    f"live detector {self.name!r}: make_live {self.make_live!r} names no "
+                    f"function ({err})"
+                ) from None
+        return make(ctx)
 
 
 _REGISTRY: dict[str, Detector] = {}
@@ -187,24 +218,6 @@ def title(name: str) -> str:
 
 
 # --------------------------------------------------------------------------- built-ins
-def _llmd_live(ctx: LiveContext) -> Any:
-    from vlafail_rl.transforms import LLMDScore
-
-    return LLMDScore(ctx.llmd_stats)
-
-
-def _acc_live(ctx: LiveContext) -> Any:
-    from vlafail_rl.transforms import ACCScore
-
-    s = ctx.acc_settings
-    return ACCScore(
-        executed=ctx.executed,
-        v_min=s.get("v_min", 1e-3),
-        ema=s.get("ema", 0.9),
-        start=s.get("start", "zero"),
-    )
-
-
 def _ace_replay(ctx: Any) -> Any:
     from vlafail_rl.detectors.baselines import ace_scores
 
@@ -253,9 +266,11 @@ _BUILTIN = (
     Detector("stac", "STAC", "replay", 30, "#9c755f", replay=_stac_replay, uses_samples=True,
              description="MMD between consecutive steps' sampled chunks (Sentinel)"),
     Detector("acc", "ACC", "live", 40, "#f28e2b", fail_member=True, live_key="acc_score",
-             make_live=_acc_live, description="action-chunk consistency"),
+             make_live="vlafail_rl.transforms.live:acc_transform",
+             description="action-chunk consistency"),
     Detector("llmd", "LLMD", "live", 50, "#4e79a7", fail_member=True, live_key="llmd_score",
-             make_live=_llmd_live, description="last-layer Mahalanobis distance"),
+             make_live="vlafail_rl.transforms.live:llmd_transform",
+             description="last-layer Mahalanobis distance"),
     Detector("fail", "FAIL", "fused", 60, "#e15759", calibrated=False,
              description="LLMD OR ACC (online), their rank fusion (offline)"),
     Detector("time", "Time (control)", "control", 90, "#bab0ac", calibrated=False,
