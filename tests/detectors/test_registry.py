@@ -131,7 +131,7 @@ def test_the_registry_names_live_transforms_by_import_path_and_refuses_bad_ones(
     assert acc.make_live == "vlafail_rl.transforms.live:acc_transform"
     t = acc.live_transform(LiveContext(8, 16, None, {"v_min": 0.02, "ema": 0.8}))
     assert isinstance(t, ACCScore) and (t.config.v_min, t.config.ema) == (0.02, 0.8)
-    with pytest.raises(ValueError, match="'package.module:function'"):
+    with pytest.raises(ValueError, match=r"'package\.module:function'"):
         Detector("bad", "Bad", "live", live_key="bad_score", make_live="no_colon")
     missing = Detector("gone", "Gone", "live", live_key="g", make_live="vlafail_rl.transforms:nope")
     with pytest.raises(ValueError, match="names no function"):
