@@ -45,8 +45,9 @@ from vlafail_rl.pipeline.config import (
     DemoSettings,
     LLMDSettings,
 )
-from vlafail_rl.policies import PolicyActor, load_chunked_policy, train_mlp_flow
+from vlafail_rl.policies import PolicyActor, load_chunked_policy
 from vlafail_rl.report.tables import main_tables
+from vlafail_rl.training import train_mlp_flow
 
 logger = logging.getLogger("second_policy")
 

@@ -128,12 +128,6 @@ LAYERS = (
 )
 """The package's layers, lowest first: a module imports only from its own layer or below."""
 
-KNOWN_UPWARD = {
-    # issue 22, still open: the second policy's file holds its trainer
-    ("vlafail_rl.policies.mlp_flow", "vlafail_rl.data.demos"),
-    ("vlafail_rl.policies.mlp_flow", "vlafail_rl.training.data"),
-}
-
 
 def _layer(module: str) -> int:
     parts = module.split(".")
@@ -145,10 +139,7 @@ def _layer(module: str) -> int:
 
 
 def test_no_import_runs_back_up_the_layers():
-    upward = {(m, t) for m, ts in _graph().items() for t in ts if _layer(t) > _layer(m)}
-    new = sorted(upward - KNOWN_UPWARD)
-    assert not new, "imports that run back up the layers: " + ", ".join(
-        f"{a} -> {b}" for a, b in new
+    upward = sorted((m, t) for m, ts in _graph().items() for t in ts if _layer(t) > _layer(m))
+    assert not upward, "imports that run back up the layers: " + ", ".join(
+        f"{a} -> {b}" for a, b in upward
     )
-    fixed = sorted(KNOWN_UPWARD - upward)
-    assert not fixed, f"fixed, so remove them from KNOWN_UPWARD: {fixed}"

@@ -26,12 +26,11 @@ from vlafail_rl.policies import (
     noise_from_seed,
     sample_chunks,
     save_mlp_flow,
-    train_mlp_flow,
 )
 from vlafail_rl.policies.formats import registered_policy_formats
 from vlafail_rl.policies.interface import check_policy
 from vlafail_rl.policies.mlp_flow import MLP_FLOW_FORMAT, mlp_flow_fingerprint
-from vlafail_rl.training import fit_llmd
+from vlafail_rl.training import fit_llmd, train_mlp_flow
 
 OBS, D, H, R, F = 7, 3, 8, 4, 12
 

@@ -49,7 +49,6 @@ __getattr__, __dir__ = lazy_exports(
         "sample_chunks": "interface",
         "save_mlp_flow": "mlp_flow",
         "save_policy": "checkpoint",
-        "train_mlp_flow": "mlp_flow",
     },
 )
 
@@ -84,5 +83,4 @@ __all__ = [
     "sample_chunks",
     "save_mlp_flow",
     "save_policy",
-    "train_mlp_flow",
 ]

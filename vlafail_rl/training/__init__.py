@@ -15,6 +15,8 @@ __getattr__, __dir__ = lazy_exports(
         "fit_llmd": "fit_llmd",
         "fit_llmd_from_files": "fit_llmd",
         "train": "trainer",
+        "train_mlp_flow": "mlp_flow",
+        "warmup_cosine_lr": "schedule",
     },
 )
 
@@ -27,4 +29,6 @@ __all__ = [
     "fit_llmd",
     "fit_llmd_from_files",
     "train",
+    "train_mlp_flow",
+    "warmup_cosine_lr",
 ]

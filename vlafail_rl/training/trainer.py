@@ -21,7 +21,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import math
 import time
 from dataclasses import asdict
 from typing import Any
@@ -41,6 +40,7 @@ from vlafail_rl.policies import (
 )
 from vlafail_rl.training.data import ChunkWindows
 from vlafail_rl.training.evaluate import evaluate_success
+from vlafail_rl.training.schedule import warmup_cosine_lr
 
 __all__ = ["PolicyArch", "TrainConfig", "train"]
 
@@ -50,10 +50,7 @@ logger = logging.getLogger(__name__)
 
 
 def _lr_at(step: int, cfg: TrainConfig) -> float:
-    if step < cfg.warmup:
-        return cfg.lr * (step + 1) / cfg.warmup
-    progress = (step - cfg.warmup) / max(1, cfg.steps - cfg.warmup)
-    return cfg.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+    return warmup_cosine_lr(step, cfg.steps, cfg.lr, cfg.warmup)
 
 
 def _make_loggers(cfg: TrainConfig) -> list[Any]:
