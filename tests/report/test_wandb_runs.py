@@ -506,3 +506,19 @@ def test_the_report_builder_maps_each_panel_to_a_wandb_workspaces_panel(pipeline
     chart = grid.kwargs["panels"][2]
     assert chart.kwargs["query"] == {"summaryTable": {"tableKey": f"{TASK}/pr_curve_table"}}
     assert chart.kwargs["chart_name"] == "wandb/line/v0"
+
+
+def test_the_dashboards_doc_example_runs_on_a_run_folder(pipeline, capsys):
+    """docs/dashboards.md's example, on this test's run folder and task in place of the
+    quick run's ``runs/pipeline/quick`` and PickCube."""
+    import re
+
+    cfg, _, _ = pipeline
+    doc = Path(__file__).resolve().parents[2] / "docs" / "dashboards.md"
+    (block,) = re.findall(r"```python\n(.*?)```", doc.read_text(), flags=re.S)
+    code = block.replace("runs/pipeline/quick", str(cfg.run_dir)).replace("PickCube", TASK)
+    scope: dict = {}
+    exec(compile(code, str(doc), "exec"), scope)
+    printed = capsys.readouterr().out
+    assert str(cfg.run_dir.resolve()) in printed and "quick" in printed
+    assert "suite" in scope["columns"] and scope["rows"]
