@@ -296,6 +296,7 @@ class FailureMonitor(Transform):
         self.bound_to = dict(thresholds.bound_to)
         self.check_binding = check_binding
         self._checked: set[str] = set()
+        self._step_checked = False
         keys = {n: (score_keys or {}).get(n, f"{n}_score") for n in names}
         super().__init__(
             in_keys=list(keys.values()),
@@ -384,8 +385,9 @@ class FailureMonitor(Transform):
                 )
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        if len(self._checked) < 2:
+        if not self._step_checked:  # once, at the first step (ACC's chunk length is known)
             self._check_stack()
+            self._step_checked = True
         n = max(1, next_tensordict.batch_size.numel())
         scores = []
         for key in self.score_keys.values():
