@@ -29,6 +29,7 @@ from vlafail_rl.detectors import (
     ACCState,
     LLMDStatistics,
     acc_step,
+    or_alarm,
     ace_scores,
     mmd_rbf_median,
 )
@@ -68,7 +69,7 @@ def measure(batch: int, samples: int = 32, rounds: int = 15) -> dict[str, float]
         chunk, feats = policy.predict_action_chunk(obs, noise="fixed", return_features=True)
         s_llmd = stats.score(feats)
         _, s_acc = acc_step(state, chunk[..., :3], acc_cfg)
-        return (s_llmd > tau_llmd) | (s_acc > tau_acc)
+        return or_alarm([s_llmd, s_acc], [tau_llmd, tau_acc])
 
     def ace():
         return ace_scores(policy.sample_chunks(obs, samples), cell)
