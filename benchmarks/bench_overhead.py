@@ -29,9 +29,9 @@ from vlafail_rl.detectors import (
     ACCState,
     LLMDStatistics,
     acc_step,
-    or_alarm,
     ace_scores,
     mmd_rbf_median,
+    or_alarm,
 )
 from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
 
