@@ -31,6 +31,7 @@ __all__ = [
     "PROTOCOLS",
     "check_protocol",
     "end_on_success_view",
+    "episode_end",
     "first_success",
 ]
 
@@ -40,6 +41,30 @@ def first_success(success: Any) -> int | None:
     flags = np.asarray(success, dtype=np.float64).reshape(len(success), -1)[:, 0] > 0.5
     hits = np.flatnonzero(flags)
     return int(hits[0]) if hits.size else None
+
+
+def episode_end(
+    protocol: str, length: int, success_at_horizon: bool, first: int | None
+) -> tuple[int, bool]:
+    """``(length, succeeded)`` of a stored fixed-horizon episode read under ``protocol``: the
+    one definition of the end-on-success cut (episode objects and stored score tables both
+    read it).
+
+    Args:
+        protocol: ``"fixed-horizon"`` or ``"end-on-success"``.
+        length: the stored episode's number of queries.
+        success_at_horizon: its success at the last query.
+        first: the index of its first successful query (None: never).
+
+    Example:
+        >>> episode_end("fixed-horizon", 12, False, 4), episode_end("end-on-success", 12, False, 4)
+        ((12, False), (5, True))
+        >>> episode_end("end-on-success", 12, False, None)
+        (12, False)
+    """
+    if check_protocol(protocol) == "fixed-horizon":
+        return length, bool(success_at_horizon)
+    return (length, False) if first is None else (int(first) + 1, True)
 
 
 def end_on_success_view(episode: Any) -> Any:
@@ -57,11 +82,12 @@ def end_on_success_view(episode: Any) -> Any:
             f"episode {episode.index} ({episode.path}) stores no per-step success; the "
             "end-on-success reading needs it: recollect with this version"
         )
-    k = first_success(episode.steps["success"])
-    if k is None:
+    success = episode.steps["success"]
+    n, ok = episode_end("end-on-success", len(success), episode.success, first_success(success))
+    if not ok:
         return replace(episode, success=False)
     if episode.meta.get("protocol") == "end-on-success":
         return replace(episode, success=True)  # already ends at its first success
-    steps = {name: t[: k + 1] for name, t in episode.steps.items()}
+    steps = {name: t[:n] for name, t in episode.steps.items()}
     meta = {**episode.meta, "protocol": "end-on-success"}
     return replace(episode, success=True, steps=steps, meta=meta)

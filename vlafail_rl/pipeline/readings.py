@@ -57,11 +57,12 @@ class ProtocolView:
 
 def _end(meta: Mapping[str, Any], protocol: str, stored: int) -> tuple[int, bool]:
     """(length, succeeded) of an episode of ``stored`` scored queries under ``protocol``."""
+    from vlafail_rl.data.protocols import episode_end
+
     n = int(meta.get("length", stored))
     if protocol == "fixed-horizon":
-        return n, bool(meta["success"])
-    k = meta["first_success"]
-    return (n, False) if k is None else (int(k) + 1, True)
+        return episode_end(protocol, n, bool(meta["success"]), None)
+    return episode_end(protocol, n, False, meta["first_success"])
 
 
 def available_protocols(metas: Sequence[Mapping[str, Any]]) -> list[str]:
