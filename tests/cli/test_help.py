@@ -12,7 +12,7 @@ from vlafail_rl.cli.main import main
 
 COMMANDS = [
     ["synthetic-demo"], ["demos"], ["suites"], ["train"], ["fit-llmd"], ["collect"],
-    ["calibrate"], ["score"], ["evaluate"], ["report"],
+    ["calibrate"], ["score"], ["evaluate"], ["report"], ["serve"],
     ["pipeline"], ["pipeline", "quick"], ["pipeline", "default"], ["pipeline", "full"],
 ]  # fmt: skip
 MARKUP = re.compile(r"``|`|:class:|:func:|:meth:|:mod:|:data:")

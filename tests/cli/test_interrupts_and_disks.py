@@ -109,10 +109,10 @@ def test_a_plugin_that_raises_is_one_line_naming_it_and_plugins_load_from_the_wo
 
 
 def test_an_unknown_command_is_refused_with_exit_2_even_with_help():
-    for args in (["serve", "--help"], ["serve"]):
+    for args in (["serf", "--help"], ["serf"]):
         proc = subprocess.run([str(VLAFAIL), *args], capture_output=True, text=True)
         assert proc.returncode == 2
-        assert "unknown command 'serve'" in proc.stderr and "collect" in proc.stderr
+        assert "unknown command 'serf'" in proc.stderr and "collect" in proc.stderr
 
 
 @contextlib.contextmanager

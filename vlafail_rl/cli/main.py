@@ -14,7 +14,16 @@ from typing import Annotated
 import tyro
 
 from vlafail_rl import __version__
-from vlafail_rl.cli import collect, demos, evaluate, pipeline, suites, synthetic_demo, train
+from vlafail_rl.cli import (
+    collect,
+    demos,
+    evaluate,
+    pipeline,
+    serve,
+    suites,
+    synthetic_demo,
+    train,
+)
 from vlafail_rl.cli.common import setup_logging
 from vlafail_rl.pipeline.config import PipelineConfig
 
@@ -42,6 +51,7 @@ Command = (
     | Annotated[
         pipeline.Report, tyro.conf.subcommand("report", description=pipeline.Report.__doc__)
     ]
+    | Annotated[serve.Serve, tyro.conf.subcommand("serve", description=serve.Serve.__doc__)]
 )
 
 _RUNNERS = {
@@ -56,6 +66,7 @@ _RUNNERS = {
     evaluate.Evaluate: evaluate.main,
     PipelineConfig: pipeline.main,
     pipeline.Report: pipeline.main_report,
+    serve.Serve: serve.main,
 }
 
 
@@ -69,6 +80,7 @@ COMMANDS = (
     "calibrate",
     "score",
     "evaluate",
+    "serve",
     "suites",
     "synthetic-demo",
 )

@@ -1,7 +1,10 @@
 """Checkpoint formats: :func:`load_chunked_policy` loads any registered format as a
 :class:`~vlafail_rl.policies.interface.ChunkedPolicy`; :func:`register_policy_format` adds
 one (see ``docs/policies.md``). The built-in formats are the project's flow policy
-(``vlafail-flow-policy``) and the MLP flow policy (``vlafail-mlp-flow``)."""
+(``vlafail-flow-policy``), the MLP flow policy (``vlafail-mlp-flow``) and a policy server's
+address folder (``vlafail-remote``); a LeRobot pi0 / pi05 / SmolVLA folder (its own
+``config.json``, ``"type"`` instead of ``"format"``) loads through
+:mod:`vlafail_rl.policies.lerobot`."""
 
 from __future__ import annotations
 
@@ -49,9 +52,12 @@ def _register_builtin() -> None:
     """The formats this package ships (registered when first needed, never at import)."""
     from vlafail_rl.policies.checkpoint import CHECKPOINT_FORMAT
     from vlafail_rl.policies.mlp_flow import MLP_FLOW_FORMAT, load_mlp_flow
+    from vlafail_rl.policies.remote import load_remote
+    from vlafail_rl.policies.server import REMOTE_FORMAT
 
     _FORMATS.setdefault(CHECKPOINT_FORMAT, _load_flow_policy)
     _FORMATS.setdefault(MLP_FLOW_FORMAT, load_mlp_flow)
+    _FORMATS.setdefault(REMOTE_FORMAT, load_remote)
 
 
 def load_chunked_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedPolicy, dict]:
@@ -67,6 +73,13 @@ def load_chunked_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedP
     path = Path(path)
     doc = read_json(path / "config.json", "policy checkpoint config")
     fmt = doc.get("format")
+    from vlafail_rl.policies.lerobot import is_lerobot_checkpoint
+
+    if fmt is None and is_lerobot_checkpoint(doc):  # LeRobot's own folder layout
+        from vlafail_rl.policies.lerobot import load_lerobot_policy
+
+        policy, meta = load_lerobot_policy(path, device)
+        return check_policy(policy), meta
     if fmt not in _FORMATS:
         raise ValueError(
             f"{path / 'config.json'} has checkpoint format {fmt!r}; registered formats: "
