@@ -10,6 +10,15 @@ PIP    := $(PY) -m pip
 # `make setup TORCH_SPEC='torch==2.13.0 --index-url ...'`.
 TORCH_SPEC ?= torch==2.13.0
 STAMP  := $(VENV)/.vlafail-installed
+# The LeRobot environment (.venv-lerobot): Python 3.12, lerobot 0.7.1 (pi0, pi05, SmolVLA) and
+# the package's serving part, without the simulator. lerobot needs numpy >= 2 and Python >= 3.12,
+# ManiSkill's motion planner numpy < 2, so the two cannot share one environment; a LeRobot
+# policy reaches collection through `vlafail serve`. About 6 GB (torch's CUDA build: the CPU
+# wheel on disk is for Python 3.11 only). Skip it with `make setup LEROBOT=0`.
+LEROBOT       ?= 1
+LEROBOT_SPEC  ?= lerobot[pi,smolvla]==0.7.1
+LR_VENV       := .venv-lerobot
+LR_STAMP      := $(LR_VENV)/.vlafail-installed
 
 .PHONY: setup system-deps test test-fast demo lint format bench clean help
 
@@ -20,7 +29,7 @@ help:
 	@echo "make lint   - ruff check and format check"
 	@echo "make bench  - run the benchmarks in benchmarks/"
 
-setup: system-deps $(STAMP)
+setup: system-deps $(STAMP) $(if $(filter 1,$(LEROBOT)),$(LR_STAMP))
 
 # System packages ManiSkill needs for CPU rendering (a Mesa Vulkan driver); detects what the
 # machine has and exits at once when nothing is missing.
@@ -33,6 +42,14 @@ $(STAMP): pyproject.toml Makefile
 	$(PIP) install -q --upgrade pip
 	$(PIP) install -q $(TORCH_SPEC)
 	$(PIP) install -q -e ".[dev]"
+	@touch $@
+
+$(LR_STAMP): pyproject.toml Makefile
+	@test -x $(LR_VENV)/bin/python || "$$(bash tools/find_python312.sh)" -m venv $(LR_VENV)
+	$(LR_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LR_VENV)/bin/python -m pip install -q "$(LEROBOT_SPEC)" "tensordict>=0.13" "tyro>=0.8" \
+		"websockets>=13" "msgpack>=1.0" "pytest>=8"
+	$(LR_VENV)/bin/python -m pip install -q --no-deps -e .
 	@touch $@
 
 test: setup
@@ -58,4 +75,4 @@ bench: setup
 	@for b in benchmarks/bench_*.py; do m=$$(basename $$b .py); echo "== $$m"; $(PY) -m benchmarks.$$m || exit 1; done
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache .hypothesis runs
+	rm -rf $(VENV) $(LR_VENV) .pytest_cache .ruff_cache .hypothesis runs

@@ -303,8 +303,9 @@ def test_train_mlp_flow_learns_is_seeded_and_writes_the_ckpt_root_layout(tmp_pat
 
 
 def test_the_runnable_examples_of_docs_policies_run(tmp_path, monkeypatch):
-    """docs/policies.md runs as written (the LeRobot / openpi recipes, marked untested, are only
-    compiled: neither library is a dependency)."""
+    """docs/policies.md runs as written. The openpi recipe (marked untested) and the LeRobot
+    example (run by tests/lerobot_env/test_lerobot_docs.py in the LeRobot environment) are
+    only compiled here: neither library is a dependency of the main environment."""
     import re
     import tempfile
     from pathlib import Path
@@ -316,7 +317,7 @@ def test_the_runnable_examples_of_docs_policies_run(tmp_path, monkeypatch):
     ran = 0
     for block in blocks:
         code = compile(block, str(doc), "exec")
-        if not block.startswith("# Untested here"):
+        if not block.startswith(("# Untested here", "# In .venv-lerobot")):
             exec(code, namespace)
             ran += 1
     assert ran == 2 and len(blocks) == 4

@@ -33,18 +33,28 @@ class Serve:
     in-process)."""
     device: str = "cpu"
     """Where the policy runs (cpu, cuda)."""
+    threads: int = 0
+    """torch's CPU threads for the policy (0: torch's default, all cores). On a machine whose
+    cores the collection also uses, fewer threads avoid the two spinning against each other
+    (python -m benchmarks.bench_server measures both)."""
 
     def __post_init__(self) -> None:
         if not 0 <= self.port < 65536:
             raise ValueError(f"--port must be in [0, 65535], got {self.port}")
         if self.max_batch < 1:
             raise ValueError(f"--max-batch must be >= 1, got {self.max_batch}")
+        if self.threads < 0:
+            raise ValueError(f"--threads must be >= 0, got {self.threads}")
 
 
 def main(cmd: Serve) -> None:
+    import torch
+
     from vlafail_rl.policies import load_chunked_policy
     from vlafail_rl.policies.server import PolicyServer, write_address
 
+    if cmd.threads:
+        torch.set_num_threads(cmd.threads)
     token = os.environ.get("VLAFAIL_POLICY_TOKEN")
     if cmd.token_file is not None:
         if not cmd.token_file.is_file():

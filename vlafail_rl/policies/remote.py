@@ -12,6 +12,7 @@ Errors name the server: one that is not reachable, closes mid-call, is slower th
 
 from __future__ import annotations
 
+import inspect
 import itertools
 import logging
 from pathlib import Path
@@ -75,6 +76,9 @@ class RemotePolicy:
         from websockets.exceptions import InvalidHandshake, InvalidURI
         from websockets.sync.client import connect
 
+        options: dict[str, Any] = {}
+        if "legacy" in inspect.signature(connect).parameters:  # websockets >= 17: one plain
+            options["legacy"] = True  # connection, not the reconnecting iterator
         try:
             self._conn = connect(
                 self.url,
@@ -83,6 +87,7 @@ class RemotePolicy:
                 open_timeout=self.timeout,
                 proxy=None,
                 user_agent_header=f"vlafail-rl/{__version__}",
+                **options,
             )
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as err:
             raise PolicyServerError(

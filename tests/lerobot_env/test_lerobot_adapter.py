@@ -1,0 +1,153 @@
+"""The LeRobot adapter against real lerobot code (0.7.x): tiny SmolVLA from a checkpoint
+folder, tiny pi0 / pi05 built in-process; the tap at the first denoising call, noise
+determinism, the refusals, and a server round trip equal to in-process bit for bit."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+import torch
+from lerobot_helpers import INSTRUCTIONS, batch, tiny_pi
+
+from vlafail_rl.policies import load_chunked_policy, sample_chunks
+from vlafail_rl.policies.interface import check_policy
+from vlafail_rl.policies.lerobot import (
+    LEROBOT_TESTED,
+    LeRobotChunkedPolicy,
+    lerobot_fingerprint,
+    load_lerobot_policy,
+)
+from vlafail_rl.policies.remote import RemotePolicy
+from vlafail_rl.policies.server import PolicyServer
+
+
+def test_the_tested_lerobot_release_is_installed():
+    import lerobot
+
+    assert lerobot.__version__.split(".")[:2] == LEROBOT_TESTED.split(".")[:2]
+
+
+def _first_call_input(policy, b, noise):
+    """The input of every call of the expert's output projection, by a hook of its own."""
+    calls = []
+    proj = policy.module.model.action_out_proj
+    handle = proj.register_forward_pre_hook(lambda m, a: calls.append(a[0].detach().clone()))
+    try:
+        policy.predict_action_chunk(b, noise)
+    finally:
+        handle.remove()
+    return calls
+
+
+def _check_adapter(policy, steps: int) -> None:
+    check_policy(policy)
+    b = batch(3)
+    noise = torch.randn(3, *policy.noise_shape, generator=torch.Generator().manual_seed(1))
+    chunk = policy.predict_action_chunk(b, noise)
+    assert chunk.shape == (3, policy.chunk_length, policy.action_dim)
+    assert torch.equal(chunk, policy.predict_action_chunk(b, noise))  # same noise, same chunk
+    other = policy.predict_action_chunk(b, torch.randn(3, *policy.noise_shape))
+    assert not torch.equal(chunk, other)
+    feats = policy.llmd_features(b)
+    assert feats.shape == (3, policy.chunk_length, policy.feature_dim)
+    assert torch.equal(feats, policy.llmd_features(b))
+    calls = _first_call_input(policy, b, policy.prior_noise.expand(3, *policy.noise_shape))
+    assert len(calls) == steps  # one call per denoising step
+    assert torch.equal(calls[0].float(), feats)  # the tap keeps the first, from a0*
+    assert not torch.equal(calls[1].float(), feats)
+    both = policy.predict_with_features(b, policy.prior_noise.expand(3, *policy.noise_shape))
+    assert torch.equal(both[1], feats)
+    assert torch.equal(
+        both[0], policy.predict_action_chunk(b, policy.prior_noise.expand(3, *policy.noise_shape))
+    )
+    assert sample_chunks(policy, b, 2).shape == (3, 2, policy.chunk_length, policy.action_dim)
+
+
+def test_smolvla_from_its_folder_through_the_protocol(smolvla_dir):
+    policy, meta = load_chunked_policy(smolvla_dir)
+    assert isinstance(policy, LeRobotChunkedPolicy) and policy.kind == "smolvla"
+    assert meta["fingerprint"] == lerobot_fingerprint(smolvla_dir)
+    assert policy.noise_shape == (8, 32) and policy.executed == 4
+    _check_adapter(policy, steps=policy.module.config.num_steps)
+
+
+@pytest.mark.parametrize("kind", ["pi0", "pi05"])
+def test_pi0_and_pi05_through_the_protocol(kind, monkeypatch, tmp_path):
+    policy, pre, post = tiny_pi(kind, monkeypatch, tok_dir=tmp_path / "tok")
+    chunked = LeRobotChunkedPolicy(policy, pre, post, instruction=INSTRUCTIONS[0], executed=4)
+    _check_adapter(chunked, steps=policy.config.num_inference_steps)
+
+
+def test_pi05_memory_options_are_refused_by_name(monkeypatch, tmp_path):
+    policy, pre, post = tiny_pi("pi05", monkeypatch, tok_dir=tmp_path / "tok")
+    for option in ("use_visual_memory", "use_proprioceptive_memory"):
+        patched = copy.copy(policy.config)
+        setattr(patched, option, True)
+        policy.config, saved = patched, policy.config
+        try:
+            with pytest.raises(ValueError, match=f"{option}=True: that memory keeps every"):
+                LeRobotChunkedPolicy(policy, pre, post, instruction=INSTRUCTIONS[0], executed=4)
+        finally:
+            policy.config = saved
+
+
+def test_bad_policies_and_instructions_are_one_line_errors(smolvla_dir, tmp_path):
+    policy, _ = load_lerobot_policy(smolvla_dir)
+    lerobot_policy, pre, post = policy.module, policy.pre, policy.post
+    with pytest.raises(ValueError, match=r"cannot encode \['grasp', 'banana'\]"):
+        policy.set_instruction("grasp the banana")
+    with pytest.raises(ValueError, match="ACC needs 1 <= executed < chunk_size = 8"):
+        LeRobotChunkedPolicy(lerobot_policy, pre, post, instruction="push the cube", executed=8)
+    # without a camera feature
+    cfg = copy.copy(lerobot_policy.config)
+    cfg.input_features = {
+        k: v for k, v in cfg.input_features.items() if not k.startswith("observation.images")
+    }
+    lerobot_policy.config, saved = cfg, lerobot_policy.config
+    try:
+        with pytest.raises(ValueError, match="has no camera feature: pi0, pi05 and SmolVLA"):
+            LeRobotChunkedPolicy(lerobot_policy, pre, post, instruction="push", executed=4)
+    finally:
+        lerobot_policy.config = saved
+    # without the expert's output projection
+    proj = lerobot_policy.model.action_out_proj
+    del lerobot_policy.model.action_out_proj
+    try:
+        with pytest.raises(ValueError, match=r"has no 'model\.action_out_proj'"):
+            LeRobotChunkedPolicy(lerobot_policy, pre, post, instruction="push", executed=4)
+    finally:
+        lerobot_policy.model.action_out_proj = proj
+    # a folder without the sidecar
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "config.json").write_text((smolvla_dir / "config.json").read_text())
+    with pytest.raises(ValueError, match=r"has no vlafail\.json with an 'instruction'"):
+        load_lerobot_policy(bare)
+    other = tmp_path / "act"
+    other.mkdir()
+    (other / "config.json").write_text(json.dumps({"type": "act"}))
+    with pytest.raises(ValueError, match="registered formats"):
+        load_chunked_policy(other)
+
+
+def test_a_served_smolvla_answers_as_in_process_bit_for_bit(smolvla_dir):
+    policy, meta = load_chunked_policy(smolvla_dir)
+    b = batch(2, seed=5)
+    noise = torch.randn(2, *policy.noise_shape, generator=torch.Generator().manual_seed(2))
+    a0 = policy.prior_noise.expand(2, *policy.noise_shape)
+    with PolicyServer(policy, meta, max_batch=1) as server:
+        remote = RemotePolicy(server.url, server.token)
+        assert remote.meta["fingerprint"] == meta["fingerprint"]
+        assert torch.equal(remote.prior_noise, policy.prior_noise)
+        assert (remote.feature_dim, remote.noise_shape) == (policy.feature_dim, policy.noise_shape)
+        assert torch.equal(
+            remote.predict_action_chunk(b, noise), policy.predict_action_chunk(b, noise)
+        )
+        assert torch.equal(remote.llmd_features(b), policy.llmd_features(b))
+        for mine, theirs in zip(
+            remote.predict_with_features(b, a0), policy.predict_with_features(b, a0), strict=True
+        ):
+            assert torch.equal(mine, theirs)
+        remote.close()
