@@ -16,7 +16,7 @@ STAMP  := $(VENV)/.vlafail-installed
 # policy reaches collection through `vlafail serve`. About 6 GB (torch's CUDA build: the CPU
 # wheel on disk is for Python 3.11 only). Skip it with `make setup LEROBOT=0`.
 LEROBOT       ?= 1
-LEROBOT_SPEC  ?= lerobot[pi,smolvla]==0.7.1
+LEROBOT_SPEC  ?= lerobot[pi,smolvla,dataset,training]==0.7.1
 LR_VENV       := .venv-lerobot
 LR_STAMP      := $(LR_VENV)/.vlafail-installed
 

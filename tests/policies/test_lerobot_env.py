@@ -8,9 +8,10 @@ it): there a missing environment is a failure, not a skip.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
-import time
+import sys
 from pathlib import Path
 
 import pytest
@@ -47,57 +48,107 @@ def test_the_adapter_tests_pass_against_real_lerobot(lerobot_python):
 
 
 @pytest.mark.slow
-def test_a_served_smolvla_is_scored_live_by_a_collection(lerobot_python, tmp_path):
+def test_fine_tune_the_lerobot_way_then_score_it_live(lerobot_python, tmp_path, monkeypatch):
+    """scripts/lerobot_fine_tune_then_fit.py without the pipeline: RGB demos of two tasks ->
+    a LeRobotDataset -> lerobot-train (a few steps) -> one server per task; then LLMD fitted
+    on the served policy and a scored collection through the server."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "lerobot_ftf", ROOT / "scripts" / "lerobot_fine_tune_then_fit.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, script)  # its dataclasses look it up
+    spec.loader.exec_module(script)
+    import tyro
+
+    out = tmp_path / "run"
+    args = tyro.cli(
+        script.Args,
+        args=[
+            *("--tasks", "PickCube", "PushCube", "--out", str(out), "--demos", "2"),
+            *("--demo-workers", "1", "--steps", "4", "--batch-size", "2"),
+            *("--eval-episodes", "0", "--no-pipeline"),
+            *("--lerobot-python", str(lerobot_python)),
+        ],
+    )
+    servers: dict = {}
+    try:
+        _scored_through_the_servers(script.run(args, servers), out, lerobot_python, tmp_path)
+    finally:
+        for proc in servers.values():
+            proc.kill()
+            proc.wait()
+
+
+def _scored_through_the_servers(result, out, lerobot_python, tmp_path):
     from tensordict import TensorDict
 
+    from vlafail_rl.data.demos import load_dataset
     from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, load_rollouts
     from vlafail_rl.detectors import LLMDStatistics
     from vlafail_rl.policies import load_chunked_policy
 
-    ckpt, address = tmp_path / "smolvla", tmp_path / "served"
-    build = (
-        "import sys; from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla; "
-        "build_tiny_smolvla(sys.argv[1], state_dim=29, action_dim=4, "
-        "instructions=['pick up the red cube'], image_size=64, chunk_size=16, executed=8)"
-    )
-    subprocess.run([str(lerobot_python), "-c", build, str(ckpt)], check=True, cwd=tmp_path)
-    server = subprocess.Popen(
+    assert set(result["summaries"]) == {"PickCube", "PushCube"}
+    info = json.loads((out / "lerobot" / "dataset" / "meta" / "info.json").read_text())
+    lengths = [
+        int(load_dataset(out / "demos" / t)[0]["demo_length"].sum())
+        for t in ("PickCube", "PushCube")
+    ]
+    assert info["total_episodes"] == 4 and info["total_frames"] == sum(lengths)
+    read = subprocess.run(
         [
-            *(str(lerobot_python), "-m", "vlafail_rl.cli.main", "serve", "--ckpt", str(ckpt)),
-            *("--address", str(address), "--port", "0"),
+            str(lerobot_python),
+            "-c",
+            "import sys; from lerobot.datasets.lerobot_dataset import LeRobotDataset as D; "
+            "d = D('vlafail/maniskill-demos', root=sys.argv[1]); "
+            "print(sorted(d.meta.tasks.index)); print(tuple(d[0]['observation.state'].shape))",
+            str(out / "lerobot" / "dataset"),
         ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
+        capture_output=True,
         text=True,
+        check=True,
     )
-    try:
-        deadline = time.time() + 120
-        while not (address / "config.json").is_file():
-            assert server.poll() is None and time.time() < deadline, server.stderr.read()
-            time.sleep(0.2)
-        policy, meta = load_chunked_policy(address)
-        assert policy.in_keys == ("observation", "pixels") and policy.noise_shape == (16, 32)
-        g = torch.Generator().manual_seed(0)
-        frames = TensorDict(
-            {
-                "observation": torch.randn(32, 29, generator=g),
-                "pixels": torch.randint(0, 256, (32, 128, 128, 3), generator=g, dtype=torch.uint8),
-            },
-            [32],
-        )
-        stats = tmp_path / "stats.safetensors"
-        LLMDStatistics.fit(
-            [policy.llmd_features(frames)],
-            checkpoint_fingerprint=meta["fingerprint"],
-            noise_seed=policy.noise_seed,
-        ).save(stats)
-        out = tmp_path / "rollouts"
-        cfg = CollectConfig(ckpt=address, stats=stats, episodes=1, out=out, v_min=0.01)
-        collect_rollouts(cfg, progress=False)
-        (episode,) = load_rollouts(out)
-        assert episode.steps["chunk"].shape == (12, 16, 4)  # 96 steps, R = 8
-        llmd, acc = episode.steps["llmd"], episode.steps["acc"]
-        assert torch.isfinite(llmd).all() and (llmd > 0).all() and torch.isfinite(acc).all()
-    finally:
-        server.kill()
-        server.wait()
+    tasks, state = read.stdout.strip().splitlines()[-2:]
+    assert "pick up the red cube and lift it to the goal" in tasks and "slide the cube" in tasks
+    assert state == "(29,)"  # PushCube's 25 zero-padded to PickCube's 29
+
+    policies = {
+        t: load_chunked_policy(out / "policies" / t / "checkpoint")
+        for t in ("PickCube", "PushCube")
+    }
+    # One set of trained weights, one instruction per task: two fingerprints.
+    assert policies["PickCube"][1]["fingerprint"] != policies["PushCube"][1]["fingerprint"]
+    trained = out / "lerobot" / "policies"
+    assert (trained / "PickCube" / "lerobot" / "model.safetensors").samefile(
+        trained / "PushCube" / "lerobot" / "model.safetensors"
+    )
+    policy, meta = policies["PushCube"]
+    g = torch.Generator().manual_seed(0)
+    frames = TensorDict(
+        {
+            "observation": torch.randn(32, 25, generator=g),
+            "pixels": torch.randint(0, 256, (32, 64, 64, 3), generator=g, dtype=torch.uint8),
+        },
+        [32],
+    )
+    stats = tmp_path / "stats.safetensors"
+    LLMDStatistics.fit(
+        [policy.llmd_features(frames)],
+        checkpoint_fingerprint=meta["fingerprint"],
+        noise_seed=policy.noise_seed,
+    ).save(stats)
+    rollouts = tmp_path / "rollouts"
+    cfg = CollectConfig(
+        ckpt=out / "policies" / "PushCube" / "checkpoint",
+        stats=stats,
+        task="PushCube",
+        episodes=1,
+        out=rollouts,
+        v_min=0.01,
+    )
+    collect_rollouts(cfg, progress=False)
+    (episode,) = load_rollouts(rollouts)
+    assert episode.steps["chunk"].shape == (12, 16, 4)  # 96 steps, R = 8
+    llmd, acc = episode.steps["llmd"], episode.steps["acc"]
+    assert torch.isfinite(llmd).all() and (llmd > 0).all() and torch.isfinite(acc).all()

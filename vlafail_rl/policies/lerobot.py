@@ -183,6 +183,15 @@ class LeRobotChunkedPolicy:
         """vlafail's batch (``observation`` ``[B, O]``, ``pixels`` ``[B, S, S, 3]`` uint8) as
         the raw LeRobot frame the preprocessor takes."""
         obs = batch.get("observation").float()
+        if obs.shape[-1] != self.obs_dim:
+            if obs.shape[-1] > self.obs_dim:
+                raise ValueError(
+                    f"observations of size {obs.shape[-1]} for {self.source}, whose "
+                    f"observation.state has {self.obs_dim}"
+                )
+            # a task with a smaller state than the policy's largest: zero-padded at the end,
+            # as vlafail_rl.data.lerobot_dataset writes its frames
+            obs = torch.nn.functional.pad(obs, (0, self.obs_dim - obs.shape[-1]))
         pixels = batch.get("pixels")
         if pixels.dtype == torch.uint8:
             images = pixels.permute(0, 3, 1, 2).float() / 255.0
@@ -312,6 +321,8 @@ def load_lerobot_policy(
     vlm = getattr(cfg, "vlm_model_name", None)
     if isinstance(vlm, str) and not Path(vlm).is_absolute() and (path / vlm).is_dir():
         cfg.vlm_model_name = str(path / vlm)  # a backbone config kept inside the folder
+    elif isinstance(vlm, str) and not Path(vlm).is_dir() and (path / "vlm").is_dir():
+        cfg.vlm_model_name = str(path / "vlm")  # built elsewhere, then moved with the folder
     cfg.device = device
     policy = get_policy_class(cfg.type).from_pretrained(str(path), config=cfg)
     pre, post = make_pre_post_processors(

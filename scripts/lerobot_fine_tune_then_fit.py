@@ -1,0 +1,223 @@
+"""A LeRobot VLA the LeRobot way, then vlafail on it: RGB demos -> a LeRobotDataset (one
+instruction per episode, several paraphrases per task) -> lerobot's own training of one tiny
+SmolVLA on every task -> one policy server per task (the same weights, that task's
+instruction) -> the pipeline (fit LLMD -> calibration rollouts -> thresholds -> test rollouts
+over every suite -> replayed baselines -> evaluate -> report) on the served checkpoints.
+
+Runs from the main environment; the LeRobot steps run in ``.venv-lerobot`` (built by
+``make setup``), because lerobot and the simulator's motion planner need different numpy
+majors. The SmolVLA is built offline from lerobot's classes (no hub) and trained from random
+weights on CPU, so expect a weak policy from a short run: the ID success per task is measured
+through the server and printed, and the pipeline's report states it.
+
+Usage::
+
+    .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --tasks PickCube PushCube \
+        --demos 100 --steps 20000
+    .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --demo-root runs/demos-rgb \
+        --no-pipeline   # train and measure ID success only
+
+Everything lands in ``--out``: ``demos/<task>`` (unless ``--demo-root``), ``lerobot/``
+(the LeRobotDataset, the initial and trained checkpoints, per-task folders), ``policies/<task>``
+(address folders and ``summary.json``) and ``pipeline/``. A rerun reuses every finished stage.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+import tyro
+
+from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
+from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
+from vlafail_rl.pipeline import PipelineConfig, run_pipeline
+from vlafail_rl.pipeline.config import (
+    BaselineSettings,
+    CalibrationSettings,
+    CollectSettings,
+    DemoSettings,
+)
+from vlafail_rl.policies import PolicyActor, load_chunked_policy
+
+logger = logging.getLogger("lerobot_fine_tune_then_fit")
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Args:
+    tasks: tuple[str, ...] = ("PickCube", "PushCube")
+    out: Path = Path("runs/lerobot")
+    demo_root: Path | None = None
+    """Existing RGB demo datasets <demo_root>/<task> (vlafail demos --obs-mode rgb)."""
+    demos: int = 100
+    demo_workers: int = 2
+    image_size: int = 64
+    steps: int = 20000
+    """lerobot-train steps."""
+    batch_size: int = 16
+    lr: float | None = None
+    """Peak learning rate (None: SmolVLA's preset, 1e-4)."""
+    width: int = 64
+    layers: int = 2
+    chunk_length: int = 16
+    executed: int = 8
+    seed: int = 0
+    eval_episodes: int = 10
+    """ID rollouts per task through the server (0: skip)."""
+    pipeline: bool = True
+    """Run the pipeline on the served policies after training."""
+    collect: CollectSettings = field(
+        default_factory=lambda: CollectSettings(calibration_rollouts=30, test_episodes=10)
+    )
+    calibration: CalibrationSettings = field(
+        default_factory=lambda: CalibrationSettings(sizes=(20,))
+    )
+    baselines: BaselineSettings = field(default_factory=BaselineSettings)
+    seeds: int = 1
+    wandb_mode: Literal["offline", "online", "disabled"] = "offline"
+    lerobot_python: Path = ROOT / ".venv-lerobot" / "bin" / "python"
+    server_threads: int = 1
+    """torch threads of each policy server (the collection's workers share the cores)."""
+
+
+def prepare(args: Args, demo_root: Path) -> dict[str, Path]:
+    """Dataset, tiny SmolVLA and lerobot training, in the LeRobot environment."""
+    if not args.lerobot_python.is_file():
+        raise FileNotFoundError(
+            f"no LeRobot environment at {args.lerobot_python}: run make setup (see README)"
+        )
+    cmd = [str(args.lerobot_python), "-m", "vlafail_rl.training.lerobot"]
+    cmd += ["--demo-root", str(demo_root.resolve()), "--tasks", *args.tasks]
+    cmd += ["--out", str((args.out / "lerobot").resolve()), "--steps", str(args.steps)]
+    cmd += ["--batch-size", str(args.batch_size), "--width", str(args.width)]
+    cmd += ["--layers", str(args.layers), "--chunk-length", str(args.chunk_length)]
+    cmd += ["--executed", str(args.executed), "--image-size", str(args.image_size)]
+    cmd += ["--seed", str(args.seed)] + ([] if args.lr is None else ["--lr", str(args.lr)])
+    proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the LeRobot steps failed (exit {proc.returncode}): {' '.join(cmd)}")
+    return {t: Path(f) for t, f in json.loads(proc.stdout.strip().splitlines()[-1]).items()}
+
+
+def serve(args: Args, task: str, folder: Path) -> subprocess.Popen:
+    """``vlafail serve`` of one task's folder; returns once its address folder is written."""
+    address = args.out / "policies" / task / "checkpoint"
+    (address / "config.json").unlink(missing_ok=True)
+    proc = subprocess.Popen(
+        [
+            *(str(args.lerobot_python), "-m", "vlafail_rl.cli.main", "serve"),
+            *("--ckpt", str(folder), "--address", str(address), "--port", "0"),
+            *("--threads", str(args.server_threads)),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 180
+    while not (address / "config.json").is_file():
+        if proc.poll() is not None or time.time() > deadline:
+            proc.kill()
+            raise RuntimeError(f"vlafail serve of {folder} did not start")
+        time.sleep(0.2)
+    return proc
+
+
+def id_success(address: Path, task: str, episodes: int, seed: int = 10_000) -> float:
+    """Success rate over ``episodes`` ID rollouts from ``a0*``, through the server."""
+    policy, _ = load_chunked_policy(address)
+    env = ManiSkillEnv(
+        task,
+        "id",
+        chunk=ChunkConfig(policy.chunk_length, policy.executed),
+        seed=seed,
+        obs_mode="rgb",
+        render_backend="cpu",
+    )
+    actor = PolicyActor(policy, noise="fixed", features=False)
+    wins = 0
+    try:
+        for _ in range(episodes):
+            td = env.reset()
+            for _ in range(env.horizon // policy.executed):
+                td = env.step(actor(td))["next"]
+            wins += int(torch.as_tensor(td["success"]).reshape(-1)[0])
+    finally:
+        env.close()
+        policy.close()
+    return wins / episodes
+
+
+def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
+    """Every stage; the policy servers it starts go into ``servers`` (the caller stops them)."""
+    demo_root = args.demo_root or args.out / "demos"
+    if args.demo_root is None:
+        for task in args.tasks:
+            generate_demos(
+                DemoConfig(
+                    task=task,
+                    num=args.demos,
+                    out_dir=demo_root / task,
+                    workers=args.demo_workers,
+                    obs_mode="rgb",
+                    image_size=args.image_size,
+                )
+            )
+    start = time.time()
+    folders = prepare(args, demo_root)
+    train_seconds = time.time() - start
+    for task, folder in folders.items():
+        servers[task] = serve(args, task, folder)
+    summaries: dict[str, Any] = {}
+    for task in args.tasks:
+        address = args.out / "policies" / task / "checkpoint"
+        summary: dict[str, Any] = {"checkpoint": str(folders[task])}
+        summary["train_seconds"] = train_seconds
+        if args.eval_episodes:
+            summary["id_success"] = id_success(address, task, args.eval_episodes)
+            summary["eval_episodes"] = args.eval_episodes
+            print(f"{task}: ID success {summary['id_success']:.0%}", flush=True)
+        (address.parent / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        summaries[task] = summary
+    if not args.pipeline:
+        return {"summaries": summaries}
+    num = min(load_dataset(demo_root / t)[1]["num_episodes"] for t in args.tasks)
+    cfg = PipelineConfig(
+        tasks=tuple(args.tasks),
+        run_dir=args.out / "pipeline",
+        obs_mode="rgb",
+        image_size=args.image_size,
+        demo_root=demo_root,
+        ckpt_root=args.out / "policies",
+        seed=args.seed,
+        seeds=args.seeds,
+        wandb_mode=args.wandb_mode,
+        demos=DemoSettings(num=num),
+        collect=args.collect,
+        calibration=args.calibration,
+        baselines=args.baselines,
+    )
+    result = run_pipeline(cfg)
+    print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")
+    return {"summaries": summaries, "report": result["report"]}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = tyro.cli(Args, args=argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    servers: dict[str, subprocess.Popen] = {}
+    try:
+        return run(args, servers)
+    finally:
+        for proc in servers.values():
+            proc.terminate()
+            proc.wait(timeout=30)
+
+
+if __name__ == "__main__":
+    main()
