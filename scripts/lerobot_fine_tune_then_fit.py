@@ -13,7 +13,7 @@ through the server and printed, and the pipeline's report states it.
 Usage::
 
     .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --tasks PickCube PushCube \
-        --demos 100 --steps 20000
+        --demos 100 --steps 10000
     .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --demo-root runs/demos-rgb \
         --no-pipeline   # train and measure ID success only
 
@@ -59,12 +59,13 @@ class Args:
     demos: int = 100
     demo_workers: int = 2
     image_size: int = 64
-    steps: int = 20000
+    steps: int = 10000
     """lerobot-train steps."""
     batch_size: int = 16
     lr: float | None = None
     """Peak learning rate (None: SmolVLA's preset, 1e-4)."""
-    width: int = 64
+    width: int = 128
+    """The tiny SmolVLM's width (the action expert's is 3/4 of it: the LLMD feature width)."""
     layers: int = 2
     chunk_length: int = 16
     executed: int = 8
@@ -79,7 +80,10 @@ class Args:
     calibration: CalibrationSettings = field(
         default_factory=lambda: CalibrationSettings(sizes=(20,))
     )
-    baselines: BaselineSettings = field(default_factory=BaselineSettings)
+    baselines: BaselineSettings = field(
+        default_factory=lambda: BaselineSettings(detectors=("ace", "stac"))
+    )
+    """Replayed baselines (Diff needs a flow loss the LeRobot adapter does not provide)."""
     seeds: int = 1
     wandb_mode: Literal["offline", "online", "disabled"] = "offline"
     lerobot_python: Path = ROOT / ".venv-lerobot" / "bin" / "python"
