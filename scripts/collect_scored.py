@@ -54,12 +54,18 @@ class HoldOnAlarm(TensorDictModuleBase):
         return td
 
 
-def make_env(task: str, suite: str, chunk: ChunkConfig, stats: str, thresholds: str, seed: int):
+def make_env(
+    task: str,
+    suite: str,
+    chunk: ChunkConfig,
+    stats: LLMDStatistics,
+    thresholds: ThresholdSet,
+    seed: int,
+):
     """The task's env with LLMD, ACC and FAIL built from the thresholds: ACC's settings are
     the ones they were calibrated with, and the statistics must be the calibration's."""
     env = ManiSkillEnv(task, suite, chunk=chunk, seed=seed)
-    ts = ThresholdSet.load(thresholds, require=["llmd", "acc"])
-    return TransformedEnv(env, scored_transforms(ts, LLMDStatistics.load(stats)))
+    return TransformedEnv(env, scored_transforms(thresholds, stats))
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -74,13 +80,14 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     args = parser.parse_args(argv)
     policy, meta = load_policy(args.ckpt)
     task = get_task(args.task).name
-    ts = ThresholdSet.load(
-        args.thresholds, expected={"checkpoint": meta["fingerprint"], "task": task}
+    ts = ThresholdSet.load(  # loaded and checked once; the env maker gets the objects
+        args.thresholds,
+        expected={"checkpoint": meta["fingerprint"], "task": task},
+        require=["llmd", "acc"],
     )
+    stats = LLMDStatistics.load(args.stats)
     chunk = ChunkConfig(policy.config.chunk_length, int(ts.acc_settings()["executed"]))
-    make = functools.partial(
-        make_env, args.task, args.suite, chunk, args.stats, args.thresholds, args.seed
-    )
+    make = functools.partial(make_env, args.task, args.suite, chunk, stats, ts, args.seed)
     collector = Collector(
         make,
         HoldOnAlarm(FlowPolicyActor(policy)),
