@@ -181,7 +181,9 @@ class LeRobotChunkedPolicy:
     # -- frames ----------------------------------------------------------------------------
     def to_frame(self, batch: TensorDictBase) -> dict[str, Any]:
         """vlafail's batch (``observation`` ``[B, O]``, ``pixels`` ``[B, S, S, 3]`` uint8) as
-        the raw LeRobot frame the preprocessor takes."""
+        the raw LeRobot frame the preprocessor takes: a smaller observation zero-padded to the
+        policy's state size, images brought to its camera side by
+        :func:`~vlafail_rl.policies.module.resize_pixels` (as demos store them)."""
         obs = batch.get("observation").float()
         if obs.shape[-1] != self.obs_dim:
             if obs.shape[-1] > self.obs_dim:
@@ -193,6 +195,13 @@ class LeRobotChunkedPolicy:
             # as vlafail_rl.data.lerobot_dataset writes its frames
             obs = torch.nn.functional.pad(obs, (0, self.obs_dim - obs.shape[-1]))
         pixels = batch.get("pixels")
+        size = getattr(self, "image_size", None)
+        if size and pixels.dtype == torch.uint8 and pixels.shape[-2] != size:
+            # the camera's side to the policy's with the resize the demos were stored with, so
+            # run-time images are the training images (LeRobot would resize otherwise)
+            from vlafail_rl.policies.module import resize_pixels
+
+            pixels = resize_pixels(pixels, size)
         if pixels.dtype == torch.uint8:
             images = pixels.permute(0, 3, 1, 2).float() / 255.0
         else:
