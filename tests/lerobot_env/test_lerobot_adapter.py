@@ -151,3 +151,31 @@ def test_a_served_smolvla_answers_as_in_process_bit_for_bit(smolvla_dir):
         ):
             assert torch.equal(mine, theirs)
         remote.close()
+
+
+def test_camera_images_and_smaller_states_are_brought_to_the_policy(smolvla_dir):
+    """A 128 x 128 camera image gives what its resize_pixels to the policy's 64 gives (the
+    demos' resize); a task's smaller state is zero-padded to the policy's state size."""
+    from tensordict import TensorDict
+
+    from vlafail_rl.policies.module import resize_pixels
+
+    policy, _ = load_chunked_policy(smolvla_dir)
+    g = torch.Generator().manual_seed(3)
+    big = torch.randint(0, 256, (2, 128, 128, 3), generator=g, dtype=torch.uint8)
+    state = torch.randn(2, 6, generator=g)
+    noise = torch.randn(2, *policy.noise_shape, generator=g)
+    camera = TensorDict({"observation": state, "pixels": big}, [2])
+    stored = TensorDict(
+        {
+            "observation": torch.nn.functional.pad(state, (0, policy.obs_dim - 6)),
+            "pixels": resize_pixels(big, policy.image_size),
+        },
+        [2],
+    )
+    assert torch.equal(
+        policy.predict_action_chunk(camera, noise), policy.predict_action_chunk(stored, noise)
+    )
+    too_big = TensorDict({"observation": torch.randn(2, 40), "pixels": big}, [2])
+    with pytest.raises(ValueError, match="observations of size 40"):
+        policy.llmd_features(too_big)
