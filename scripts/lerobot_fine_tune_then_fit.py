@@ -110,26 +110,31 @@ def prepare(args: Args, demo_root: Path) -> dict[str, Path]:
     return {t: Path(f) for t, f in json.loads(proc.stdout.strip().splitlines()[-1]).items()}
 
 
-def serve(args: Args, task: str, folder: Path) -> subprocess.Popen:
-    """``vlafail serve`` of one task's folder; returns once its address folder is written."""
-    address = args.out / "policies" / task / "checkpoint"
-    (address / "config.json").unlink(missing_ok=True)
-    proc = subprocess.Popen(
-        [
-            *(str(args.lerobot_python), "-m", "vlafail_rl.cli.main", "serve"),
-            *("--ckpt", str(folder), "--address", str(address), "--port", "0"),
-            *("--threads", str(args.server_threads)),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.DEVNULL,
-    )
+def serve(args: Args, folders: dict[str, Path]) -> dict[str, subprocess.Popen]:
+    """``vlafail serve`` of each task's folder, started together; returns once every address
+    folder is written."""
+    servers, addresses = {}, {}
+    for task, folder in folders.items():
+        address = addresses[task] = args.out / "policies" / task / "checkpoint"
+        (address / "config.json").unlink(missing_ok=True)
+        servers[task] = subprocess.Popen(
+            [
+                *(str(args.lerobot_python), "-m", "vlafail_rl.cli.main", "serve"),
+                *("--ckpt", str(folder), "--address", str(address), "--port", "0"),
+                *("--threads", str(args.server_threads)),
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+        )
     deadline = time.time() + 180
-    while not (address / "config.json").is_file():
-        if proc.poll() is not None or time.time() > deadline:
-            proc.kill()
-            raise RuntimeError(f"vlafail serve of {folder} did not start")
-        time.sleep(0.2)
-    return proc
+    for task, address in addresses.items():
+        while not (address / "config.json").is_file():
+            if servers[task].poll() is not None or time.time() > deadline:
+                for proc in servers.values():
+                    proc.kill()
+                raise RuntimeError(f"vlafail serve of {folders[task]} did not start")
+            time.sleep(0.2)
+    return servers
 
 
 def id_success(address: Path, task: str, episodes: int, seed: int = 10_000) -> float:
@@ -175,8 +180,7 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
     start = time.time()
     folders = prepare(args, demo_root)
     train_seconds = time.time() - start
-    for task, folder in folders.items():
-        servers[task] = serve(args, task, folder)
+    servers.update(serve(args, folders))
     summaries: dict[str, Any] = {}
     for task in args.tasks:
         address = args.out / "policies" / task / "checkpoint"
