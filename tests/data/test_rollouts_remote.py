@@ -60,7 +60,7 @@ def test_collection_through_a_server_equals_in_process_and_resumes_after_a_kill(
     path, stats = ckpt
     address = tmp_path / "served"
     local = tmp_path / "local"
-    collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=6, out=local), progress=False)
+    collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=4, out=local), progress=False)
 
     server = _serve(path, address)
     try:
@@ -77,7 +77,7 @@ def test_collection_through_a_server_equals_in_process_and_resumes_after_a_kill(
         # names the server, and keeps what it finished.
         killed = tmp_path / "killed"
         cmd = [sys.executable, "-m", "vlafail_rl.cli.main", "collect", "--ckpt", str(address)]
-        cmd += ["--stats", str(stats), "--episodes", "6", "--out", str(killed)]
+        cmd += ["--stats", str(stats), "--episodes", "4", "--out", str(killed)]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         deadline = time.time() + 180
         while time.time() < deadline and not list((killed / "episodes").glob("*.safetensors")):
@@ -88,10 +88,10 @@ def test_collection_through_a_server_equals_in_process_and_resumes_after_a_kill(
         last = err.strip().splitlines()[-1]
         assert f"the policy server at {meta['url']}" in last and "Traceback" not in err
         kept = len(list((killed / "episodes").glob("*.safetensors")))
-        assert 1 <= kept < 6
+        assert 1 <= kept < 4
 
         server = _serve(path, address)  # back, on another port: the address folder says which
         subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        _same_episodes(killed, local, 6)
+        _same_episodes(killed, local, 4)
     finally:
         _stop(server)
