@@ -177,9 +177,9 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
                     image_size=args.image_size,
                 )
             )
-    start = time.time()
     folders = prepare(args, demo_root)
-    train_seconds = time.time() - start
+    record = args.out / "lerobot" / "train" / "vlafail_train.json"  # lerobot-train's wall time
+    train_seconds = json.loads(record.read_text())["seconds"] if record.is_file() else None
     servers.update(serve(args, folders))
     summaries: dict[str, Any] = {}
     for task in args.tasks:

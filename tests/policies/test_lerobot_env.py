@@ -90,6 +90,9 @@ def _scored_through_the_servers(result, out, lerobot_python, tmp_path):
     from vlafail_rl.policies import load_chunked_policy
 
     assert set(result["summaries"]) == {"PickCube", "PushCube"}
+    record = json.loads((out / "lerobot" / "train" / "vlafail_train.json").read_text())
+    assert record["steps"] == 4 and record["seconds"] > 0
+    assert result["summaries"]["PushCube"]["train_seconds"] == record["seconds"]
     info = json.loads((out / "lerobot" / "dataset" / "meta" / "info.json").read_text())
     lengths = [
         int(load_dataset(out / "demos" / t)[0]["demo_length"].sum())

@@ -16,11 +16,15 @@ import logging
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 __all__ = ["fine_tune_lerobot", "finish_checkpoint"]
 
 logger = logging.getLogger(__name__)
+
+TRAIN_RECORD = "vlafail_train.json"
+"""Written beside lerobot's checkpoints: the training's wall time, steps and command."""
 
 
 def fine_tune_lerobot(
@@ -70,12 +74,16 @@ def fine_tune_lerobot(
     args += list(extra)
     cmd = [sys.executable, "-m", "lerobot.scripts.lerobot_train", *args]
     logger.info("fine-tuning with lerobot: %s", " ".join(cmd))
+    start = time.time()
     proc = subprocess.run(cmd, env=_offline_env())
     if proc.returncode != 0:
         raise RuntimeError(f"lerobot's training failed (exit {proc.returncode}): {' '.join(cmd)}")
     trained = out / "checkpoints" / "last" / "pretrained_model"
     if not (trained / "model.safetensors").is_file():
         raise RuntimeError(f"lerobot's training wrote no checkpoint at {trained}")
+    record = {"seconds": time.time() - start, "steps": steps, "batch_size": batch_size}
+    record["command"] = cmd
+    (out / TRAIN_RECORD).write_text(json.dumps(record, indent=2) + "\n")
     return trained
 
 
