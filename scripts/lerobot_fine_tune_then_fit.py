@@ -32,11 +32,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import torch
 import tyro
 
 from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
-from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
 from vlafail_rl.pipeline.config import (
     BaselineSettings,
@@ -44,7 +42,8 @@ from vlafail_rl.pipeline.config import (
     CollectSettings,
     DemoSettings,
 )
-from vlafail_rl.policies import PolicyActor, load_chunked_policy
+from vlafail_rl.policies import load_chunked_policy
+from vlafail_rl.training.evaluate import evaluate_success
 
 logger = logging.getLogger("lerobot_fine_tune_then_fit")
 ROOT = Path(__file__).resolve().parents[1]
@@ -137,31 +136,6 @@ def serve(args: Args, folders: dict[str, Path]) -> dict[str, subprocess.Popen]:
     return servers
 
 
-def id_success(address: Path, task: str, episodes: int, seed: int = 10_000) -> float:
-    """Success rate over ``episodes`` ID rollouts from ``a0*``, through the server."""
-    policy, _ = load_chunked_policy(address)
-    env = ManiSkillEnv(
-        task,
-        "id",
-        chunk=ChunkConfig(policy.chunk_length, policy.executed),
-        seed=seed,
-        obs_mode="rgb",
-        render_backend="cpu",
-    )
-    actor = PolicyActor(policy, noise="fixed", features=False)
-    wins = 0
-    try:
-        for _ in range(episodes):
-            td = env.reset()
-            for _ in range(env.horizon // policy.executed):
-                td = env.step(actor(td))["next"]
-            wins += int(torch.as_tensor(td["success"]).reshape(-1)[0])
-    finally:
-        env.close()
-        policy.close()
-    return wins / episodes
-
-
 def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
     """Every stage; the policy servers it starts go into ``servers`` (the caller stops them)."""
     demo_root = args.demo_root or args.out / "demos"
@@ -187,7 +161,10 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
         summary: dict[str, Any] = {"checkpoint": str(folders[task])}
         summary["train_seconds"] = train_seconds
         if args.eval_episodes:
-            summary["id_success"] = id_success(address, task, args.eval_episodes)
+            policy, _ = load_chunked_policy(address)
+            rate = evaluate_success(policy, task, "id", args.eval_episodes)  # from a0*
+            policy.close()
+            summary["id_success"] = rate.rate
             summary["eval_episodes"] = args.eval_episodes
             print(f"{task}: ID success {summary['id_success']:.0%}", flush=True)
         (address.parent / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
