@@ -301,30 +301,6 @@ def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
     assert {n.split("/")[-1] for n, ev in back["events"] if ev == "ran"} == ran
 
 
-def test_vmin_comes_from_the_demonstrations_only(first):
-    """acc.v_min = "demos": the rule on the training demonstrations, and other test rollouts
-    (more of them) leave it, and the calibration, untouched."""
-    from vlafail_rl.data.demos import load_dataset
-    from vlafail_rl.detectors import vmin_from_demos
-
-    cfg, result = first
-    run = result["runs"][0]
-    data, _ = load_dataset(cfg.run_dir / "PushCube" / "demos" / "dataset")
-    want = vmin_from_demos(data["ee_pos"], 16, 8, lengths=data["demo_length"])
-    assert run["acc_vmin"]["v_min"] == want and "demos" in run["acc_vmin"]["rule"]
-    stored = json.loads(load_rollouts(run["tests"][0]["path"])[0].meta["acc"])
-    assert stored["v_min"] == want  # what collection used
-    more = run_pipeline(replace(cfg, collect=replace(cfg.collect, test_episodes=5)))
-    events = dict(more["events"])
-    assert events["PushCube/rollouts-test-id"] == "ran"
-    for stage in ("acc-vmin", "rollouts-calibration", "thresholds"):
-        assert events[f"PushCube/{stage}"] == "skipped", stage
-    assert more["runs"][0]["acc_vmin"]["v_min"] == want
-    doc = json.loads(Path(more["runs"][0]["metrics"]["path"]).read_text())
-    assert doc["acc_vmin"]["v_min"] == want
-    run_pipeline(cfg)  # restore the cache keys for the other tests
-
-
 def test_benchmark_script_publishes_the_cached_report(first, tmp_path):
     cfg, _ = first
     spec = importlib.util.spec_from_file_location(
@@ -365,3 +341,27 @@ def test_more_seeds_add_only_the_new_seed_stages_and_the_report_rebuilds_from_ca
     )
     total_row = next(line for line in text.splitlines() if line.startswith("| **total** |"))
     assert total_row.split(" | ")[1].strip("*").split(" (")[0] == f"{recorded:.0f}"
+
+
+def test_vmin_comes_from_the_demonstrations_only(first):
+    """acc.v_min = "demos": the rule on the training demonstrations, and other test rollouts
+    (more of them) leave it, and the calibration, untouched."""
+    from vlafail_rl.data.demos import load_dataset
+    from vlafail_rl.detectors import vmin_from_demos
+
+    cfg, result = first
+    run = result["runs"][0]
+    data, _ = load_dataset(cfg.run_dir / "PushCube" / "demos" / "dataset")
+    want = vmin_from_demos(data["ee_pos"], 16, 8, lengths=data["demo_length"])
+    assert run["acc_vmin"]["v_min"] == want and "demos" in run["acc_vmin"]["rule"]
+    stored = json.loads(load_rollouts(run["tests"][0]["path"])[0].meta["acc"])
+    assert stored["v_min"] == want  # what collection used
+    more = run_pipeline(replace(cfg, collect=replace(cfg.collect, test_episodes=5)))
+    events = dict(more["events"])
+    assert events["PushCube/rollouts-test-id"] == "ran"
+    for stage in ("acc-vmin", "rollouts-calibration", "thresholds"):
+        assert events[f"PushCube/{stage}"] == "skipped", stage
+    assert more["runs"][0]["acc_vmin"]["v_min"] == want
+    doc = json.loads(Path(more["runs"][0]["metrics"]["path"]).read_text())
+    assert doc["acc_vmin"]["v_min"] == want
+    # Last in this module: the run folder now holds 5 test episodes, not the fixture's 4.
