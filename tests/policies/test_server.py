@@ -225,3 +225,21 @@ def test_the_wire_format_round_trips_and_refuses_what_it_cannot_read():
         decode(b"\xc1")
     with pytest.raises(TypeError, match=r"cannot send a torch\.complex64 tensor"):
         encode({"op": "x", "t": torch.zeros(2, dtype=torch.complex64)})
+
+
+def test_serving_a_lerobot_folder_without_lerobot_says_where_to_serve_it(tmp_path, capsys):
+    """In the main environment (no lerobot), a LeRobot checkpoint is one line pointing at
+    .venv-lerobot."""
+    import json
+
+    from vlafail_rl.cli.main import main
+    from vlafail_rl.policies.lerobot import write_sidecar
+
+    folder = tmp_path / "smolvla"
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps({"type": "smolvla", "chunk_size": 16}))
+    write_sidecar(folder, "push the cube", 8)
+    assert main(["serve", "--ckpt", str(folder), "--address", str(tmp_path / "a")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and ".venv-lerobot/bin/vlafail serve" in err[0], err
+    assert not (tmp_path / "a").exists()

@@ -298,7 +298,8 @@ def load_lerobot_policy(
     and its ``vlafail.json`` as a :class:`LeRobotChunkedPolicy`.
 
     Raises:
-        ImportError: where lerobot is not installed (it runs in ``.venv-lerobot``).
+        RuntimeError: where lerobot is not installed (it runs in ``.venv-lerobot``), saying
+            to serve the folder from there.
         ValueError: naming the file, for a folder that is not one of these policies or has no
             sidecar, and every refusal of :class:`LeRobotChunkedPolicy`.
     """
@@ -320,8 +321,8 @@ def load_lerobot_policy(
     try:
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-    except ImportError as err:
-        raise ImportError(
+    except ImportError as err:  # a RuntimeError: the CLI prints it as one line
+        raise RuntimeError(
             f"{path} is a LeRobot {doc['type']} checkpoint, but lerobot is not installed here "
             f"({err}); serve it from the LeRobot environment: .venv-lerobot/bin/vlafail serve "
             f"--ckpt {path}"
