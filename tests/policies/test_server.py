@@ -24,13 +24,18 @@ from vlafail_rl.policies.wire import PROTOCOL, WireError, decode, encode
 
 
 @pytest.fixture(scope="module")
-def served(tmp_path_factory):
+def served_path(tmp_path_factory):
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=12, action_dim=4, width=32, depth=1, heads=2)
     policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(64, 12), torch.randn(64, 4)))
     path = tmp_path_factory.mktemp("served") / "ckpt"
     save_policy(policy.eval(), path)
-    return load_chunked_policy(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def served(served_path):
+    return load_chunked_policy(served_path)
 
 
 def _batch(b, seed=0):
@@ -243,3 +248,33 @@ def test_serving_a_lerobot_folder_without_lerobot_says_where_to_serve_it(tmp_pat
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and ".venv-lerobot/bin/vlafail serve" in err[0], err
     assert not (tmp_path / "a").exists()
+
+
+def test_ctrl_c_stops_vlafail_serve_with_exit_0(served_path, tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    address = tmp_path / "addr"
+    proc = subprocess.Popen(
+        [
+            *(sys.executable, "-m", "vlafail_rl.cli.main", "serve", "--ckpt", str(served_path)),
+            *("--address", str(address), "--port", "0"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 60
+    while not (address / "config.json").is_file() and time.time() < deadline:
+        time.sleep(0.1)
+    remote, _ = load_chunked_policy(address)
+    assert torch.equal(
+        remote.llmd_features(_batch(1)),
+        load_chunked_policy(served_path)[0].llmd_features(_batch(1)),
+    )
+    remote.close()
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    assert "vlafail serve: stopped" in out and "Traceback" not in err

@@ -85,5 +85,7 @@ def main(cmd: Serve) -> None:
             flush=True,
         )
         server.wait()
+    except KeyboardInterrupt:  # how a server is meant to stop: not an interrupted job
+        print("vlafail serve: stopped", flush=True)
     finally:
         server.stop()
