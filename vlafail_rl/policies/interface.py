@@ -38,6 +38,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 __all__ = [
+    "OPTIONAL_CAPABILITIES",
     "ChunkedPolicy",
     "MissingCapabilityError",
     "check_env_inputs",
@@ -92,7 +93,9 @@ class MissingCapabilityError(ValueError):
     """A detector needs a capability the policy does not provide."""
 
 
-_OPTIONAL = ("predict_with_features", "sample_chunks", "flow_loss")
+OPTIONAL_CAPABILITIES = ("predict_with_features", "sample_chunks", "flow_loss")
+"""The optional members of the protocol (:func:`has_capability`)."""
+_OPTIONAL = OPTIONAL_CAPABILITIES
 
 
 def has_capability(policy: Any, name: str) -> bool:

@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDictBase
 
 from vlafail_rl import __version__
+from vlafail_rl.policies.interface import OPTIONAL_CAPABILITIES
 from vlafail_rl.policies.wire import PROTOCOL, WireError, decode, encode
 
 __all__ = ["PolicyServerError", "RemotePolicy", "load_remote"]
@@ -67,7 +68,7 @@ class RemotePolicy:
         for extra in ("image_size", "obs_dim"):
             if extra in spec:
                 setattr(self, extra, int(spec[extra]))
-        for name in ("predict_with_features", "sample_chunks", "flow_loss"):
+        for name in OPTIONAL_CAPABILITIES:
             if name not in self.capabilities:
                 setattr(self, name, None)  # has_capability(self, name) is then False
 

@@ -36,7 +36,7 @@ import torch
 from tensordict import TensorDict
 
 from vlafail_rl import __version__
-from vlafail_rl.policies.interface import ChunkedPolicy, has_capability
+from vlafail_rl.policies.interface import OPTIONAL_CAPABILITIES, ChunkedPolicy, has_capability
 from vlafail_rl.policies.wire import PROTOCOL, WireError, decode, encode
 
 __all__ = [
@@ -52,7 +52,6 @@ REMOTE_FORMAT = "vlafail-remote"
 """The checkpoint format of an address folder: ``config.json`` names a server's URL."""
 
 MAX_MESSAGE_BYTES = 256 * 2**20
-_OPTIONAL = ("predict_with_features", "sample_chunks", "flow_loss")
 
 
 def policy_spec(policy: ChunkedPolicy) -> dict[str, Any]:
@@ -66,7 +65,7 @@ def policy_spec(policy: ChunkedPolicy) -> dict[str, Any]:
         "in_keys": list(policy.in_keys),
         "prior_noise": policy.prior_noise.detach().float().cpu(),
         "noise_seed": None if policy.noise_seed is None else int(policy.noise_seed),
-        "capabilities": [c for c in _OPTIONAL if has_capability(policy, c)],
+        "capabilities": [c for c in OPTIONAL_CAPABILITIES if has_capability(policy, c)],
     }
     for extra in ("image_size", "obs_dim"):
         value = getattr(policy, extra, None)
