@@ -31,7 +31,8 @@ from typing import Any
 
 import tyro
 
-from vlafail_rl.report.dashboard import PROJECT, OfflineRun, group_runs
+from vlafail_rl.report.wandb_offline import OfflineRun, group_runs
+from vlafail_rl.report.wandb_runs import PROJECT
 
 logger = logging.getLogger(__name__)
 
@@ -72,7 +73,7 @@ def dashboard_spec(
     """The dashboard's definition, from the summary keys the group's runs logged.
 
     Args:
-        runs: the run folder's W&B runs (:func:`vlafail_rl.report.dashboard.group_runs`).
+        runs: the run folder's W&B runs (:func:`vlafail_rl.report.wandb_offline.group_runs`).
 
     Returns:
         ``{"version", "title", "project", "entity", "group", "runset", "sections"}``: one

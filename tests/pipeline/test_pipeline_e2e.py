@@ -138,7 +138,8 @@ def _check_wandb_runs(cfg, result):
     """The real run's W&B runs, read back from their offline files: one group, live stages."""
     import shlex
 
-    from vlafail_rl.report.dashboard import checkpoint_ref, group_runs, wandb_dirs
+    from vlafail_rl.report.wandb_offline import group_runs, wandb_dirs
+    from vlafail_rl.report.wandb_runs import checkpoint_ref
 
     runs = group_runs(cfg.run_dir, wait=60)  # W&B writes the files after finish returns
     assert {r.job_type for r in runs} == {"train", "pipeline"}  # no checkpoint run needed

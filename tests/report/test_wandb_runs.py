@@ -25,14 +25,8 @@ from safetensors.torch import save_file
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import CalibrationSettings, CollectSettings
-from vlafail_rl.report.dashboard import (
-    METRICS,
-    WandbRun,
-    checkpoint_ref,
-    group_runs,
-    read_offline_run,
-    wandb_dirs,
-)
+from vlafail_rl.report.wandb_offline import group_runs, read_offline_run, wandb_dirs
+from vlafail_rl.report.wandb_runs import METRICS, WandbRun, checkpoint_ref
 
 TASK = "PushCube"
 DETECTORS = ["ace", "diff", "stac", "acc", "llmd", "fail"]
@@ -522,3 +516,15 @@ def test_the_dashboards_doc_example_runs_on_a_run_folder(pipeline, capsys):
     printed = capsys.readouterr().out
     assert str(cfg.run_dir.resolve()) in printed and "quick" in printed
     assert "suite" in scope["columns"] and scope["rows"]
+
+
+def test_the_old_module_name_still_works_with_a_deprecation_warning():
+    import vlafail_rl.report.dashboard as old
+    from vlafail_rl.report import wandb_offline, wandb_runs
+
+    with pytest.warns(DeprecationWarning, match="wandb_offline"):
+        assert old.group_runs is wandb_offline.group_runs
+    with pytest.warns(DeprecationWarning, match="wandb_runs"):
+        assert old.WandbRun is wandb_runs.WandbRun
+    with pytest.raises(AttributeError, match="no_such_name"):
+        old.no_such_name  # noqa: B018

@@ -104,14 +104,14 @@ def _finish_loggers(loggers: list[Any], cfg: TrainConfig, summary: dict[str, Any
     """Closes the W&B run, after logging the summary and the checkpoint artifact.
 
     The artifact is ``<task>-checkpoint`` with alias ``fp-<fingerprint>``, which the
-    pipeline's runs reference (see :mod:`vlafail_rl.report.dashboard`).
+    pipeline's runs reference (see :mod:`vlafail_rl.report.wandb_runs`).
     """
     from torchrl.record.loggers.wandb import WandbLogger
 
     for lg in loggers:
         if not isinstance(lg, WandbLogger):
             continue
-        from vlafail_rl.report.dashboard import log_checkpoint
+        from vlafail_rl.report.wandb_runs import log_checkpoint
 
         run = lg.experiment
         keys = ("id_success", "train_seconds", "first_loss", "last_loss", "fingerprint")
