@@ -53,7 +53,7 @@ $(LR_STAMP): pyproject.toml Makefile
 	@touch $@
 
 test: setup
-	$(PY) -m pytest
+	$(PY) -m pytest --durations=25
 
 test-fast: setup
 	$(PY) -m pytest -m "not slow"

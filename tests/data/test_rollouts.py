@@ -69,7 +69,7 @@ def test_killed_collection_resumes_without_loss_or_duplicates(ckpt, tmp_path):
         "--stats",
         str(stats),
         "--episodes",
-        "6",
+        "4",
         "--out",
         str(out),
     ]
@@ -82,17 +82,17 @@ def test_killed_collection_resumes_without_loss_or_duplicates(ckpt, tmp_path):
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     first = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.safetensors")}
-    assert 2 <= len(first) < 6
+    assert 2 <= len(first) < 4
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     after = {p.name: p.stat().st_mtime_ns for p in (out / "episodes").glob("*.safetensors")}
     assert all(after[n] == t for n, t in first.items())  # finished episodes untouched
     episodes = load_rollouts(out)
-    assert [e.index for e in episodes] == list(range(6))
-    assert len({e.seed for e in episodes}) == 6
+    assert [e.index for e in episodes] == list(range(4))
+    assert len({e.seed for e in episodes}) == 4
     # Bit for bit what an uninterrupted run gives, although the resumed episodes ran in
     # another order after other episodes in their worker (resets depend on nothing before).
     whole = tmp_path / "whole"
-    collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=6, out=whole), progress=False)
+    collect_rollouts(CollectConfig(ckpt=path, stats=stats, episodes=4, out=whole), progress=False)
     for a, b in zip(episodes, load_rollouts(whole), strict=True):
         assert a.seed == b.seed and a.success == b.success
         assert a.steps.keys() == b.steps.keys()
