@@ -116,7 +116,7 @@ def test_pure_math_layers_import_no_env_torchrl_or_simulator():
 
 
 LAYERS = (
-    ("", "_io", "_lazy", "_numerics", "_progress", "_validation"),
+    ("", "_io", "_lazy", "_numerics", "_progress", "_seeds", "_validation"),
     ("detectors", "calibration", "metrics"),  # pure math: torch and numpy only
     ("envs", "policies"),
     ("transforms",),

@@ -25,13 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from vlafail_rl._io import OutputLock, atomic_write, check_output_dir
 from vlafail_rl._progress import progress as progress_bar
+from vlafail_rl._seeds import collection_episode_seed
 
 __all__ = [
     "BACKENDS",
@@ -73,9 +73,7 @@ def step_keys() -> dict[Any, str]:
 
 def episode_seed(base_seed: int, index: int) -> int:
     """The ManiSkill seed of episode ``index`` of a collection seeded ``base_seed``."""
-    return int(
-        np.random.SeedSequence([base_seed & 0xFFFFFFFF, 7, index]).generate_state(1)[0] % 2**31
-    )
+    return collection_episode_seed(base_seed, index)
 
 
 @dataclass

@@ -33,12 +33,12 @@ set, as replay does).
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
+from vlafail_rl._seeds import baseline_episode_seed, unseeded_episode_seed
 from vlafail_rl.detectors import ACCConfig, ace_scores, mmd_rbf_median, sample_diff_inputs
 from vlafail_rl.policies import (
     ChunkedFlowPolicy,
@@ -62,11 +62,7 @@ def baseline_generator_seed(seed: int, episode_seed: int) -> int:
         >>> baseline_generator_seed(0, 123) != baseline_generator_seed(1, 123)
         True
     """
-    return int(
-        np.random.SeedSequence(
-            [seed & 0xFFFFFFFF, 0xBA5E, episode_seed & 0xFFFFFFFF]
-        ).generate_state(1)[0]
-    )
+    return baseline_episode_seed(seed, episode_seed)
 
 
 class _SampledBaseline(Transform):
@@ -115,9 +111,7 @@ class _SampledBaseline(Transform):
 
     def _generator_seed(self, i: int, episode_seed: int | None) -> int:
         if episode_seed is None:  # the env writes no seed: use its index and episode count
-            episode_seed = int(
-                np.random.SeedSequence([i, int(self._episodes[i])]).generate_state(1)[0]
-            )
+            episode_seed = unseeded_episode_seed(i, int(self._episodes[i]))
         return baseline_generator_seed(self.seed, episode_seed)
 
     def _reset(

@@ -1,0 +1,84 @@
+"""Every seed the package derives from another, in one place.
+
+A run is reproducible from its base seed alone: each derived seed is a pure function of the
+seed it comes from and of a fixed salt naming its use, so two uses never draw from the same
+stream and adding a use never shifts another. The derivations mix with numpy's
+``SeedSequence`` (hashing, not arithmetic: neighbouring base seeds give unrelated streams),
+except :func:`suite_seed`, which keeps its readable ``1000 * base + 100 + ...`` form.
+
+| seed | of | used by |
+|---|---|---|
+| :func:`env_episode_seed` | a ManiSkillEnv's base seed, env index, episode count | ``ManiSkillEnv`` resets |
+| :func:`collection_episode_seed` | a collection's base seed, episode index | scored collection |
+| :func:`suite_seed` | the pipeline's base seed, a suite name | the pipeline's test collections |
+| :func:`baseline_episode_seed` | a baseline transform's seed, the episode's ManiSkill seed | ACE / STAC sampling, live and replayed |
+| :func:`unseeded_episode_seed` | an env index, its episode count | baselines on an env that writes no seed |
+| :func:`perturbation_seed` | the episode's ManiSkill seed | a suite's observation / action noise |
+"""  # noqa: E501
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+
+__all__ = [
+    "baseline_episode_seed",
+    "collection_episode_seed",
+    "env_episode_seed",
+    "mix",
+    "perturbation_seed",
+    "suite_seed",
+    "unseeded_episode_seed",
+]
+
+_MASK = 0xFFFFFFFF
+_COLLECTION_SALT = 7
+_BASELINE_SALT = 0xBA5E
+_PERTURBATION_SALT = 0x5EED
+
+
+def mix(*parts: int) -> int:
+    """A 32-bit seed hashed from non-negative ``parts`` (each taken modulo 2^32)."""
+    return int(np.random.SeedSequence([int(p) & _MASK for p in parts]).generate_state(1)[0])
+
+
+def env_episode_seed(base: int, env: int, count: int) -> int:
+    """The ManiSkill seed of episode ``count`` of env ``env`` of a ManiSkillEnv seeded
+    ``base`` (below 2^31, as ManiSkill takes it).
+
+    Example:
+        >>> env_episode_seed(0, 0, 0) == env_episode_seed(0, 0, 0) != env_episode_seed(0, 0, 1)
+        True
+    """
+    return mix(base, env, count) % 2**31
+
+
+def collection_episode_seed(base: int, index: int) -> int:
+    """The ManiSkill seed of episode ``index`` of a collection seeded ``base``: fixed by the
+    index alone, whatever worker runs it or in what order (so resumed collections match)."""
+    return mix(base, _COLLECTION_SALT, index) % 2**31
+
+
+def suite_seed(base: int, suite: str) -> int:
+    """The base rollout seed of the pipeline's test suite ``suite``: stable whatever other
+    suites run, and apart from the calibration rollouts (seeded ``base``)."""
+    text = json.dumps(suite, sort_keys=True, default=str, allow_nan=True)
+    return 1000 * base + 100 + int(hashlib.sha256(text.encode()).hexdigest()[:16], 16) % 100_000
+
+
+def baseline_episode_seed(seed: int, episode_seed: int) -> int:
+    """The seed of a sampling baseline's generator for one episode: live transforms and the
+    replay of a stored episode draw the same samples from it."""
+    return mix(seed, _BASELINE_SALT, episode_seed)
+
+
+def unseeded_episode_seed(env: int, count: int) -> int:
+    """A stand-in episode seed for an env that writes none: its index and episode count."""
+    return mix(env, count)
+
+
+def perturbation_seed(episode_seed: int) -> int:
+    """The seed of a suite's observation / action noise in one episode."""
+    return int(episode_seed) ^ _PERTURBATION_SALT
