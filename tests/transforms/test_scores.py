@@ -95,12 +95,13 @@ def test_partial_reset_clears_only_the_reset_env(policy, stats):
     td = env.reset()
     for _ in range(3):
         td = env.step(actor(td))["next"].clone()
-    state_before = env.transform._state.smoothed.clone()
+    ema_before, chunk_before = td["acc_ema"].clone(), td["acc_prev_chunk"].clone()
     td["_reset"] = torch.tensor([[True], [False]])
-    env.reset(td)
-    state = env.transform._state
-    assert state.smoothed[0] == 0 and not state.has_prev[0]
-    assert state.smoothed[1] == state_before[1] and state.has_prev[1]
+    state = env.reset(td)  # the state lives in the tensordict, not in the transform
+    assert state["acc_ema"][0] == 0 and state["acc_queries"][0] == 0
+    assert (state["acc_prev_chunk"][0] == 0).all()
+    assert state["acc_ema"][1] == ema_before[1] and state["acc_queries"][1] == 3
+    assert torch.equal(state["acc_prev_chunk"][1], chunk_before[1])
     env.close()
 
 

@@ -12,15 +12,23 @@ Append them to the environment of a collector::
   score of that policy query into the step's ``next`` data.
 - :class:`ACCScore` reads the predicted absolute end-effector positions of the chunk the env
   executed (``chunk_ee_pos``, written by :class:`~vlafail_rl.envs.ManiSkillEnv` itself, so it
-  also works inside workers), keeps per-env state (previous chunk, EMA) and writes the raw and
-  smoothed scores.
+  also works inside workers), carries per-env state (previous chunk, EMA, query count) and
+  writes the raw and smoothed scores.
 - :class:`FailureMonitor` turns calibrated thresholds into the per-step alarm, the latched
   episode alarm and the first alarm step, for FAIL (the OR of its members) or one detector.
 
-State lives in each transform and is reset per env on (partial) resets; every key written is
-declared in the observation spec, the LLMD features read in the action spec (the policy writes
-them with the action, so ``check_env_specs``, ``rand_step`` and ``rollout()`` without a policy
-work on scored envs), and key names are constructor arguments.
+Per-env state lives in the tensordict, as TorchRL's ``StepCounter`` keeps its count: ACC's
+previous chunk, EMA and query count (``acc_prev_chunk``, ``acc_ema``, ``acc_queries``) and the
+monitor's latched alarm, first alarm step, step and step count. A reset writes it, cleared for
+the envs being reset and kept for the others (the ``_reset`` mask of a partial reset); a step
+reads it from its input (where ``step_mdp`` carried it from the previous ``next``) and writes
+the new state into ``next``. The transform objects hold settings only, so one object serves
+any batch, and a batched env, collector or worker carries the state with the data. Every key
+written, state included, is declared in the observation spec, the state also in the state
+spec (so batched envs hand it to transforms in their workers), the LLMD features read in the
+action spec (the policy writes them with the action, so ``check_env_specs``, ``rand_step``
+and ``rollout()`` without a policy work on scored envs), and key names are constructor
+arguments.
 """
 
 from __future__ import annotations
@@ -29,11 +37,13 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Categorical, Composite, Unbounded
+from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Compose, Transform
 
+from vlafail_rl._validation import check_float_tensor
 from vlafail_rl.calibration import ThresholdSet
-from vlafail_rl.detectors import ACCConfig, ACCState, LLMDStatistics, acc_step, or_alarm
+from vlafail_rl.detectors import ACCConfig, LLMDStatistics, or_alarm
+from vlafail_rl.detectors.acc import _raw_pair
 
 __all__ = ["ACCScore", "FailureMonitor", "LLMDScore", "scored_transforms"]
 
@@ -146,6 +156,40 @@ class LLMDScore(Transform):
         return action_spec
 
 
+def _reset_flags(
+    tensordict: TensorDictBase | None, batch: torch.Size, device: torch.device | None
+) -> torch.Tensor | None:
+    """The envs being reset, shaped as the batch (``[]`` for one env); None when the input
+    carries no ``_reset`` (a full reset)."""
+    mask = tensordict.get("_reset", None) if tensordict is not None else None
+    if mask is None:
+        return None
+    mask = mask.to(device)
+    if mask.ndim > len(batch):  # the done-shaped [*batch, 1] reset signal
+        mask = mask.flatten(len(batch), -1).any(-1)
+    return mask.reshape(batch)
+
+
+def _carried(
+    tensordict: TensorDictBase | None, keys: tuple[str, ...]
+) -> tuple[torch.Tensor, ...] | None:
+    """The state entries ``keys`` of ``tensordict``, or None if it is None or lacks one."""
+    if tensordict is None:
+        return None
+    values = tuple(tensordict.get(k, None) for k in keys)
+    return None if any(v is None for v in values) else values
+
+
+def _missing_state(owner: str, keys: tuple[str, ...], tensordict: TensorDictBase) -> ValueError:
+    lacking = [k for k in keys if k not in tensordict.keys()]
+    return ValueError(
+        f"{owner}: no {lacking} in the step's input: the transform keeps its per-env state in "
+        "the tensordict (declared in the observation and state specs) and reads the previous "
+        "one there; step the env with the tensordict its reset or previous step (through "
+        "step_mdp) returned, and let the policy write into that tensordict"
+    )
+
+
 class ACCScore(Transform):
     """Writes ACC's raw and smoothed score of each policy query, with per-env state.
 
@@ -157,11 +201,23 @@ class ACCScore(Transform):
             deprecated name of ``ema``.
         positions_key: the chunk's predicted absolute end-effector positions ``[*, H, 3]``.
         raw_key, score_key: output keys (``[*, 1]`` float; 0 at reset).
+        prev_chunk_key, ema_key, count_key: the per-env state (the fields of
+            :class:`~vlafail_rl.detectors.ACCState`): the last chunk ``[*, H, 3]`` (zeros
+            after a reset), the EMA ``[*, 1]`` (in the chunk's dtype) and the queries since
+            the reset ``[*, 1]`` int64 (an env has a previous chunk when it is > 0).
+
+    The state travels in the tensordict like TorchRL's ``StepCounter``: written at reset (kept
+    for the envs a partial reset leaves running, cleared for the others) and into each step's
+    ``next`` data, declared in the observation spec (so ``step_mdp`` carries it to the next
+    step's input) and in the state spec (so batched envs hand it to their workers); H and the
+    dtype come from the env's ``positions_key`` spec.
 
     Example:
         >>> t = ACCScore(executed=8)
         >>> t.score_key, t.raw_key
         ('acc_score', 'acc_raw')
+        >>> t.state_keys
+        ('acc_prev_chunk', 'acc_ema', 'acc_queries')
     """
 
     def __init__(
@@ -177,6 +233,9 @@ class ACCScore(Transform):
         start: str = "zero",
         *,
         alpha: float | None = None,
+        prev_chunk_key: str = "acc_prev_chunk",
+        ema_key: str = "acc_ema",
+        count_key: str = "acc_queries",
     ) -> None:
         super().__init__(in_keys=[positions_key], out_keys=[raw_key, score_key])
         if alpha is not None:
@@ -192,9 +251,16 @@ class ACCScore(Transform):
         self.positions_key = positions_key
         self.raw_key = raw_key
         self.score_key = score_key
-        self._state: ACCState | None = None
+        self.prev_chunk_key = prev_chunk_key
+        self.ema_key = ema_key
+        self.count_key = count_key
         self.chunk_length: int | None = None
-        """H, once the first chunk was seen."""
+        """H, once the env's specs or its first chunk were seen."""
+
+    @property
+    def state_keys(self) -> tuple[str, str, str]:
+        """The keys of the per-env state: previous chunk, EMA, query count."""
+        return (self.prev_chunk_key, self.ema_key, self.count_key)
 
     def settings(self) -> dict[str, Any]:
         """The settings scores depend on, named as a thresholds file's ``bound_to.acc``."""
@@ -205,16 +271,6 @@ class ACCScore(Transform):
             out["chunk_length"] = self.chunk_length
         return out
 
-    def _ensure_state(self, positions: torch.Tensor) -> ACCState:
-        flat = positions.reshape(-1, *positions.shape[-2:])
-        if self._state is None or self._state.prev_chunk.shape != flat.shape:
-            self._state = ACCState.zeros(
-                flat.shape[0], flat.shape[1], flat.shape[2], flat.dtype, flat.device
-            )
-            self.config.resolve_overlap(flat.shape[1])  # fail early on a bad overlap
-            self.chunk_length = int(flat.shape[1])
-        return self._state
-
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         positions = next_tensordict.get(self.positions_key, None)
         if positions is None:
@@ -222,29 +278,118 @@ class ACCScore(Transform):
                 f"no {self.positions_key!r} in the env's output: ACCScore needs an env with "
                 "chunk execution (ManiSkillEnv(chunk=ChunkConfig(H, R)))"
             )
-        state = self._ensure_state(positions)
-        raw, smoothed = acc_step(state, positions.reshape(state.prev_chunk.shape), self.config)
+        state = _carried(tensordict, self.state_keys)
+        if state is None:
+            raise _missing_state("ACCScore", self.state_keys, tensordict)
         batch = next_tensordict.batch_size
+        chunk = positions.reshape(max(1, batch.numel()), *positions.shape[-2:])
+        if self.chunk_length is None:
+            self.chunk_length = int(chunk.shape[1])
+        raw, smoothed, score = self._update(chunk, *state)
         next_tensordict.set(self.raw_key, raw.reshape(*batch, 1).float())
-        next_tensordict.set(self.score_key, smoothed.reshape(*batch, 1).float())
+        next_tensordict.set(self.score_key, score.reshape(*batch, 1).float())
+        # a copy: the state must not share its storage with the env's output
+        next_tensordict.set(self.prev_chunk_key, positions.clone())
+        next_tensordict.set(self.ema_key, smoothed.reshape(*batch, 1))
+        next_tensordict.set(self.count_key, (state[2] + 1).reshape(*batch, 1))
         return next_tensordict
+
+    def _update(
+        self,
+        chunk: torch.Tensor,
+        prev_chunk: torch.Tensor,
+        ema: torch.Tensor,
+        count: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:func:`~vlafail_rl.detectors.acc_step` without mutation: ``chunk`` ``[B, H, D]``
+        against the carried state -> ``(raw, new EMA, score)``, each ``[B]``, the same
+        operations in the same order (so the same bits)."""
+        check_float_tensor(chunk, "chunks", 3, "[B, H, D]")
+        if prev_chunk.numel() != chunk.numel():
+            raise ValueError(
+                f"chunk has shape {tuple(chunk.shape)} but the ACC state "
+                f"{self.prev_chunk_key!r} holds {tuple(prev_chunk.shape)}"
+            )
+        cfg = self.config
+        n = chunk.shape[0]
+        overlap = cfg.resolve_overlap(chunk.shape[-2])
+        steps = count.reshape(n)
+        raw = _raw_pair(prev_chunk.reshape(chunk.shape), chunk, cfg, overlap)
+        raw = torch.where(steps > 0, raw, torch.zeros_like(raw))
+        smoothed = ema.reshape(n).to(chunk.dtype).mul(cfg.ema).add_(raw, alpha=1.0 - cfg.ema)
+        if cfg.start == "debiased" and cfg.ema > 0.0:
+            # query k of the episode (0-based) is debiased by 1 - ema^k; k = 0 scores 0 anyway
+            k = steps.to(smoothed.dtype)
+            bias = 1.0 - torch.pow(torch.full_like(k, cfg.ema), k)
+            score = torch.where(k > 0, smoothed / bias.clamp_min(1e-12), smoothed)
+        else:
+            score = smoothed.clone()  # the EMA is stored too: no two entries share a tensor
+        return raw, smoothed, score
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
-        if self._state is not None:
-            self._state.reset_(_reset_mask(tensordict, tensordict_reset.batch_size))
-        zeros = torch.zeros(*tensordict_reset.batch_size, 1, device=tensordict_reset.device)
+        batch = tensordict_reset.batch_size
+        zeros = torch.zeros(*batch, 1, device=tensordict_reset.device)
         tensordict_reset.set(self.raw_key, zeros)
         tensordict_reset.set(self.score_key, zeros.clone())
+        positions = tensordict_reset.get(self.positions_key, None)
+        if positions is None:  # not a chunked env: the first step says so
+            return tensordict_reset
+        reset = _reset_flags(tensordict, batch, positions.device)
+        state = _carried(tensordict, self.state_keys) if reset is not None else None
+        if state is None:  # a full reset, or nothing to carry
+            prev_chunk = torch.zeros_like(positions)
+            ema = torch.zeros(*batch, 1, dtype=positions.dtype, device=positions.device)
+            count = torch.zeros(*batch, 1, dtype=torch.int64, device=positions.device)
+        else:  # keep the state of the envs not being reset
+            prev_chunk, ema, count = (s.to(positions.device) for s in state)
+            prev_chunk = prev_chunk.masked_fill(reset[..., None, None], 0.0)
+            ema = ema.masked_fill(reset[..., None], 0.0)
+            count = count.masked_fill(reset[..., None], 0)
+        tensordict_reset.set(self.prev_chunk_key, prev_chunk)
+        tensordict_reset.set(self.ema_key, ema)
+        tensordict_reset.set(self.count_key, count)
         return tensordict_reset
 
+    def _state_specs(self, chunk: TensorSpec, shape: torch.Size, device: Any) -> dict[str, Any]:
+        self.chunk_length = int(chunk.shape[-2])
+        return {
+            self.prev_chunk_key: Unbounded(
+                (*shape, *chunk.shape[-2:]), dtype=chunk.dtype, device=device
+            ),
+            self.ema_key: Unbounded((*shape, 1), dtype=chunk.dtype, device=device),
+            self.count_key: Unbounded((*shape, 1), dtype=torch.int64, device=device),
+        }
+
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        shape, device = observation_spec.shape, observation_spec.device
         for key in (self.raw_key, self.score_key):
-            observation_spec[key] = Unbounded(
-                (*observation_spec.shape, 1), device=observation_spec.device
-            )
+            observation_spec[key] = Unbounded((*shape, 1), device=device)
+        chunk = observation_spec.get(self.positions_key, None)
+        if chunk is not None:  # else not a chunked env: the first step says so
+            for key, spec in self._state_specs(chunk, shape, device).items():
+                observation_spec[key] = spec
         return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        """Declares the state among the env's inputs too (as ``StepCounter`` does), so that a
+        batched env holding this transform in its workers hands each its previous state."""
+        input_spec = super().transform_input_spec(input_spec)
+        parent = self.parent
+        if parent is None:
+            return input_spec
+        chunk = parent.output_spec["full_observation_spec"].get(self.positions_key, None)
+        if chunk is None:
+            return input_spec
+        if input_spec["full_state_spec"] is None:
+            input_spec["full_state_spec"] = Composite(
+                shape=input_spec.shape, device=input_spec.device
+            )
+        state_spec = input_spec["full_state_spec"]
+        for key, spec in self._state_specs(chunk, state_spec.shape, state_spec.device).items():
+            state_spec[key] = spec
+        return input_spec
 
 
 class FailureMonitor(Transform):
@@ -261,6 +406,13 @@ class FailureMonitor(Transform):
         alarm_key, latched_key, first_alarm_key, step_key: output keys.
         check_binding: check the score transforms of the same env against what the
             thresholds are bound to (see below); False only for thresholds written by hand.
+        count_key: the steps since the reset (``[*, 1]`` int64; ``step_key`` + 1 after a
+            step, 0 after a reset), the one state entry that is no output.
+
+    The monitor's state is its outputs ``latched_key``, ``first_alarm_key`` and ``step_key``
+    with ``count_key``; they travel in the tensordict as ``StepCounter``'s count does (written
+    at reset, kept for the envs a partial reset leaves running, read from each step's input
+    and written into its ``next`` data), declared in the observation and state specs.
 
     The thresholds hold only for scores computed as during calibration. When the env is
     built (its specs) and at the first reset and step, the monitor compares the
@@ -278,6 +430,8 @@ class FailureMonitor(Transform):
         >>> ts = calibrate({"llmd": [[1.0], [2.0]], "acc": [[0.1], [0.2]]}, alpha=0.5)
         >>> FailureMonitor(ts).detectors
         ('acc', 'llmd')
+        >>> FailureMonitor(ts).state_keys
+        ('fail_alarm_latched', 'fail_first_alarm_step', 'fail_step', 'fail_step_count')
     """
 
     def __init__(
@@ -290,6 +444,8 @@ class FailureMonitor(Transform):
         first_alarm_key: str = "fail_first_alarm_step",
         step_key: str = "fail_step",
         check_binding: bool = True,
+        *,
+        count_key: str = "fail_step_count",
     ) -> None:
         names = tuple(detectors or thresholds.fail_members or tuple(thresholds.detectors))
         thresholds.require(names)
@@ -309,21 +465,12 @@ class FailureMonitor(Transform):
         self.latched_key = latched_key
         self.first_alarm_key = first_alarm_key
         self.step_key = step_key
-        self._latched: torch.Tensor | None = None
-        self._first: torch.Tensor | None = None
-        self._steps: torch.Tensor | None = None
+        self.count_key = count_key
 
-    def _init_state(self, n: int, device: torch.device) -> None:
-        self._latched = torch.zeros(n, dtype=torch.bool, device=device)
-        self._first = torch.full((n,), -1, dtype=torch.int64, device=device)
-        self._steps = torch.zeros(n, dtype=torch.int64, device=device)
-
-    def _write(self, td: TensorDictBase, alarm: torch.Tensor) -> None:
-        batch = td.batch_size
-        td.set(self.alarm_key, alarm.reshape(*batch, 1))
-        td.set(self.latched_key, self._latched.reshape(*batch, 1).clone())
-        td.set(self.first_alarm_key, self._first.reshape(*batch, 1).clone())
-        td.set(self.step_key, self._steps.reshape(*batch, 1).clone())
+    @property
+    def state_keys(self) -> tuple[str, str, str, str]:
+        """The keys of the per-env state: latched alarm, first alarm step, step, count."""
+        return (self.latched_key, self.first_alarm_key, self.step_key, self.count_key)
 
     def _score_transforms(self) -> list[Transform]:
         """The transforms of the env this monitor sits in (outermost TransformedEnv first)."""
@@ -388,7 +535,8 @@ class FailureMonitor(Transform):
         if not self._step_checked:  # once, at the first step (ACC's chunk length is known)
             self._check_stack()
             self._step_checked = True
-        n = max(1, next_tensordict.batch_size.numel())
+        batch = next_tensordict.batch_size
+        n = max(1, batch.numel())
         scores = []
         for key in self.score_keys.values():
             score = next_tensordict.get(key, None)
@@ -398,42 +546,78 @@ class FailureMonitor(Transform):
                 )
             scores.append(score.reshape(n))
         alarm = or_alarm(scores, [self.taus[name] for name in self.score_keys])
-        if self._latched is None or self._latched.numel() != n:
-            self._init_state(n, next_tensordict.device)
-        new = alarm & ~self._latched
-        self._first = torch.where(new, self._steps, self._first)
-        self._latched |= alarm
-        self._write(next_tensordict, alarm)
-        self._steps += 1
+        state = _carried(tensordict, self.state_keys)
+        if state is None:
+            raise _missing_state("FailureMonitor", self.state_keys, tensordict)
+        latched, first, _, count = (s.reshape(n) for s in state)
+        new = alarm & ~latched
+        next_tensordict.set(self.alarm_key, alarm.reshape(*batch, 1))
+        next_tensordict.set(self.latched_key, (latched | alarm).reshape(*batch, 1))
+        next_tensordict.set(self.first_alarm_key, torch.where(new, count, first).reshape(*batch, 1))
+        next_tensordict.set(self.step_key, count.reshape(*batch, 1).clone())
+        next_tensordict.set(self.count_key, (count + 1).reshape(*batch, 1))
         return next_tensordict
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
     ) -> TensorDictBase:
         self._check_stack()
-        n = max(1, tensordict_reset.batch_size.numel())
-        if self._latched is None or self._latched.numel() != n:
-            self._init_state(n, tensordict_reset.device)
-        else:
-            mask = _reset_mask(tensordict, tensordict_reset.batch_size).to(self._latched.device)
-            self._latched.masked_fill_(mask, False)
-            self._first.masked_fill_(mask, -1)
-            self._steps.masked_fill_(mask, 0)
-        self._write(
-            tensordict_reset, torch.zeros(n, dtype=torch.bool, device=tensordict_reset.device)
-        )
+        batch, device = tensordict_reset.batch_size, tensordict_reset.device
+        shape = (*batch, 1)
+        tensordict_reset.set(self.alarm_key, torch.zeros(shape, dtype=torch.bool, device=device))
+        reset = _reset_flags(tensordict, batch, device)
+        state = _carried(tensordict, self.state_keys) if reset is not None else None
+        if state is None:  # a full reset, or nothing to carry
+            state = (
+                torch.zeros(shape, dtype=torch.bool, device=device),
+                torch.full(shape, -1, dtype=torch.int64, device=device),
+                torch.zeros(shape, dtype=torch.int64, device=device),
+                torch.zeros(shape, dtype=torch.int64, device=device),
+            )
+        else:  # keep the state of the envs not being reset
+            mask = reset[..., None]
+            latched, first, step, count = (s.to(device) for s in state)
+            state = (
+                latched.masked_fill(mask, False),
+                first.masked_fill(mask, -1),
+                step.masked_fill(mask, 0),
+                count.masked_fill(mask, 0),
+            )
+        for key, value in zip(self.state_keys, state, strict=True):
+            tensordict_reset.set(key, value)
         return tensordict_reset
+
+    def _state_specs(self, shape: torch.Size, device: Any) -> dict[str, Any]:
+        shape = (*shape, 1)
+        return {
+            self.latched_key: Categorical(2, shape=shape, dtype=torch.bool, device=device),
+            self.first_alarm_key: Unbounded(shape, dtype=torch.int64, device=device),
+            self.step_key: Unbounded(shape, dtype=torch.int64, device=device),
+            self.count_key: Unbounded(shape, dtype=torch.int64, device=device),
+        }
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._check_stack()
-        shape, dev = (*observation_spec.shape, 1), observation_spec.device
-        observation_spec[self.alarm_key] = Categorical(2, shape=shape, dtype=torch.bool, device=dev)
-        observation_spec[self.latched_key] = Categorical(
-            2, shape=shape, dtype=torch.bool, device=dev
+        shape, dev = observation_spec.shape, observation_spec.device
+        observation_spec[self.alarm_key] = Categorical(
+            2, shape=(*shape, 1), dtype=torch.bool, device=dev
         )
-        observation_spec[self.first_alarm_key] = Unbounded(shape, dtype=torch.int64, device=dev)
-        observation_spec[self.step_key] = Unbounded(shape, dtype=torch.int64, device=dev)
+        for key, spec in self._state_specs(shape, dev).items():
+            observation_spec[key] = spec
         return observation_spec
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        """Declares the state among the env's inputs too (as ``StepCounter`` does), so that a
+        batched env holding this transform in its workers hands each its previous state."""
+        input_spec = super().transform_input_spec(input_spec)
+        if input_spec["full_state_spec"] is None:
+            input_spec["full_state_spec"] = Composite(
+                shape=input_spec.shape, device=input_spec.device
+            )
+        state_spec = input_spec["full_state_spec"]
+        for key, spec in self._state_specs(state_spec.shape, state_spec.device).items():
+            state_spec[key] = spec
+        return input_spec
 
 
 def scored_transforms(
