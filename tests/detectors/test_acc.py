@@ -8,7 +8,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vlafail_rl.detectors import ACCConfig, ACCState, acc_scores, acc_step
+from vlafail_rl.detectors import ACCConfig, ACCState, acc_scores, acc_step, acc_update
 
 
 def brute_force_acc(chunks, r, o, v_min, alpha, velocity_norm):
@@ -274,3 +274,23 @@ def test_acc_scores_takes_ema_and_keeps_alpha_as_a_deprecated_alias():
     assert torch.equal(old, ema)
     with pytest.warns(DeprecationWarning, match="ACCConfig.ema"):
         assert ACCConfig(executed=4, ema=0.7).alpha == 0.7
+
+
+@pytest.mark.parametrize("start", ["zero", "debiased"])
+def test_acc_update_carried_by_hand_equals_the_batch_scores_and_mutates_nothing(start):
+    gen = torch.Generator().manual_seed(3)
+    chunks = torch.randn(2, 9, 6, 3, generator=gen).cumsum(dim=2)  # [B, T, H, D]
+    cfg = ACCConfig(executed=2, v_min=0.05, ema=0.7, start=start)
+    prev, ema, k = torch.zeros(2, 6, 3), torch.zeros(2), torch.zeros(2, dtype=torch.int64)
+    got = []
+    for t in range(chunks.shape[1]):
+        before = (prev.clone(), ema.clone(), k.clone())
+        _, new_ema, score = acc_update(prev, ema, k, chunks[:, t], cfg)
+        assert all(torch.equal(x, y) for x, y in zip(before, (prev, ema, k), strict=True))
+        assert score.data_ptr() != new_ema.data_ptr()
+        got.append(score)
+        prev, ema, k = chunks[:, t], new_ema, k + 1
+    want = torch.stack(
+        [acc_scores(chunks[b], 2, v_min=0.05, ema=0.7, start=start) for b in range(2)]
+    )
+    torch.testing.assert_close(torch.stack(got, dim=1), want, rtol=0, atol=1e-6)

@@ -1,7 +1,8 @@
 """Failure detectors as pure torch/numpy functions (no environment or TorchRL imports).
 
 - :class:`LLMDStatistics`: token-wise last-layer Mahalanobis distance (fit, score, save/load).
-- :func:`acc_scores` / :func:`acc_step`: action chunk consistency, batch and incremental.
+- :func:`acc_scores` / :func:`acc_step` / :func:`acc_update`: action chunk consistency, batch,
+  incremental, and incremental as a pure function of the carried state.
 - :func:`rank_fusion` / :func:`or_alarm`: FAIL, threshold-free and calibrated.
 - :func:`ace_scores`, :func:`stac_scores`, :func:`diff_scores`: the paper's baselines.
 """
@@ -23,6 +24,7 @@ __getattr__, __dir__ = lazy_exports(
         "acc_raw": "acc",
         "acc_scores": "acc",
         "acc_step": "acc",
+        "acc_update": "acc",
         "ace_cell_size": "baselines",
         "ace_scores": "baselines",
         "detector_names": "registry",
@@ -55,6 +57,7 @@ __all__ = [
     "acc_raw",
     "acc_scores",
     "acc_step",
+    "acc_update",
     "ace_cell_size",
     "ace_scores",
     "detector_names",

@@ -36,6 +36,7 @@ __all__ = [
     "acc_raw",
     "acc_scores",
     "acc_step",
+    "acc_update",
     "vmin_from_demos",
 ]
 
@@ -191,8 +192,9 @@ def acc_scores(
 class ACCState:
     """Per-env state of the incremental ACC: the previous chunk and the smoothed score.
 
-    Buffers are allocated once (:meth:`zeros`) and updated in place by :func:`acc_step`, so the
-    per-step path allocates nothing but its two ``[B]`` outputs.
+    Buffers are allocated once (:meth:`zeros`) and updated in place by :func:`acc_step`. (The
+    TorchRL transform carries the same state in the tensordict instead and calls
+    :func:`acc_update`.)
 
     Attributes:
         prev_chunk: ``[B, H, D]`` last chunk seen by each env.
@@ -243,10 +245,67 @@ class ACCState:
         self.steps.masked_fill_(mask, 0.0)
 
 
+def acc_update(
+    prev_chunk: torch.Tensor,
+    smoothed: torch.Tensor,
+    queries: torch.Tensor,
+    chunk: torch.Tensor,
+    config: ACCConfig,
+    has_prev: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One policy query of ACC for a batch of envs, as a pure function of the carried state.
+
+    Args:
+        prev_chunk: ``[B, H, D]`` each env's previous chunk (any values where ``queries`` is 0).
+        smoothed: ``[B]`` the EMA after the previous query (0 after a reset).
+        queries: ``[B]`` queries since the env's reset (0: no previous chunk, so ``raw = 0``,
+            as ``raw^0``); any numeric dtype.
+        chunk: ``[B, H, D]`` the chunk each env just predicted.
+        config: the ACC hyperparameters.
+        has_prev: ``[B]`` bool, whether each env has a previous chunk (default
+            ``queries > 0``).
+
+    Returns:
+        ``(raw, new_smoothed, score)``, each ``[B]``: the raw disagreement, the EMA to carry
+        to the next query, and the score (the EMA, divided by ``1 - ema^k`` with
+        ``start="debiased"``). Nothing is modified in place; ``score`` never shares storage
+        with ``new_smoothed``.
+
+    Example:
+        >>> cfg = ACCConfig(executed=2)
+        >>> line = torch.arange(6.0).reshape(6, 1).expand(6, 3)
+        >>> raw, ema, score = acc_update(line[None, 0:4], torch.zeros(1), torch.ones(1),
+        ...                              line[None, 2:6], cfg)
+        >>> float(raw), float(score)
+        (0.0, 0.0)
+    """
+    check_float_tensor(chunk, "chunks", 3, "[B, H, D]")
+    if prev_chunk.numel() != chunk.numel():
+        raise ValueError(
+            f"chunk has shape {tuple(chunk.shape)} but the ACC state holds "
+            f"{tuple(prev_chunk.shape)}"
+        )
+    n = chunk.shape[0]
+    overlap = config.resolve_overlap(chunk.shape[-2])
+    steps = queries.reshape(n)
+    raw = _raw_pair(prev_chunk.reshape(chunk.shape), chunk, config, overlap)
+    raw = torch.where(steps > 0 if has_prev is None else has_prev, raw, torch.zeros_like(raw))
+    new = smoothed.reshape(n).to(chunk.dtype).mul(config.ema).add_(raw, alpha=1.0 - config.ema)
+    if config.start == "debiased" and config.ema > 0.0:
+        # query k of the episode (0-based) is debiased by 1 - ema^k; k = 0 scores 0 anyway
+        k = steps.to(new.dtype)
+        bias = 1.0 - torch.pow(torch.full_like(k, config.ema), k)
+        score = torch.where(k > 0, new / bias.clamp_min(1e-12), new)
+    else:
+        score = new.clone()
+    return raw, new, score
+
+
 def acc_step(
     state: ACCState, chunk: torch.Tensor, config: ACCConfig
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One policy query of ACC for a batch of envs, updating ``state`` in place.
+    """One policy query of ACC for a batch of envs, updating ``state`` in place
+    (:func:`acc_update` on an :class:`ACCState`).
 
     Envs without a previous chunk (first step after a reset) get ``raw = 0``, as ``raw^0``.
 
@@ -271,18 +330,12 @@ def acc_step(
             f"chunk has shape {tuple(chunk.shape)} but the ACC state holds "
             f"{tuple(state.prev_chunk.shape)}"
         )
-    overlap = config.resolve_overlap(chunk.shape[-2])
-    raw = _raw_pair(state.prev_chunk, chunk, config, overlap)
-    raw = torch.where(state.has_prev, raw, torch.zeros_like(raw))
-    state.smoothed.mul_(config.ema).add_(raw, alpha=1.0 - config.ema)
+    raw, smoothed, out = acc_update(
+        state.prev_chunk, state.smoothed, state.steps, chunk, config, has_prev=state.has_prev
+    )
+    state.smoothed.copy_(smoothed)
     state.prev_chunk.copy_(chunk)
     state.has_prev.fill_(True)
-    if config.start == "debiased" and config.ema > 0.0:
-        # query k of the episode (0-based) is debiased by 1 - ema^k; k = 0 scores 0 anyway
-        bias = 1.0 - torch.pow(torch.full_like(state.steps, config.ema), state.steps)
-        out = torch.where(state.steps > 0, state.smoothed / bias.clamp_min(1e-12), state.smoothed)
-    else:
-        out = state.smoothed.clone()
     state.steps.add_(1.0)
     return raw, out
 

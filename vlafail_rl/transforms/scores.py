@@ -40,10 +40,8 @@ from tensordict import TensorDictBase
 from torchrl.data import Categorical, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Compose, Transform
 
-from vlafail_rl._validation import check_float_tensor
 from vlafail_rl.calibration import ThresholdSet
-from vlafail_rl.detectors import ACCConfig, LLMDStatistics, or_alarm
-from vlafail_rl.detectors.acc import _raw_pair
+from vlafail_rl.detectors import ACCConfig, LLMDStatistics, acc_update, or_alarm
 
 __all__ = ["ACCScore", "FailureMonitor", "LLMDScore", "scored_transforms"]
 
@@ -285,7 +283,8 @@ class ACCScore(Transform):
         chunk = positions.reshape(max(1, batch.numel()), *positions.shape[-2:])
         if self.chunk_length is None:
             self.chunk_length = int(chunk.shape[1])
-        raw, smoothed, score = self._update(chunk, *state)
+        prev_chunk, ema, count = state
+        raw, smoothed, score = acc_update(prev_chunk, ema, count, chunk, self.config)
         next_tensordict.set(self.raw_key, raw.reshape(*batch, 1).float())
         next_tensordict.set(self.score_key, score.reshape(*batch, 1).float())
         # a copy: the state must not share its storage with the env's output
@@ -293,38 +292,6 @@ class ACCScore(Transform):
         next_tensordict.set(self.ema_key, smoothed.reshape(*batch, 1))
         next_tensordict.set(self.count_key, (state[2] + 1).reshape(*batch, 1))
         return next_tensordict
-
-    def _update(
-        self,
-        chunk: torch.Tensor,
-        prev_chunk: torch.Tensor,
-        ema: torch.Tensor,
-        count: torch.Tensor,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:func:`~vlafail_rl.detectors.acc_step` without mutation: ``chunk`` ``[B, H, D]``
-        against the carried state -> ``(raw, new EMA, score)``, each ``[B]``, the same
-        operations in the same order (so the same bits)."""
-        check_float_tensor(chunk, "chunks", 3, "[B, H, D]")
-        if prev_chunk.numel() != chunk.numel():
-            raise ValueError(
-                f"chunk has shape {tuple(chunk.shape)} but the ACC state "
-                f"{self.prev_chunk_key!r} holds {tuple(prev_chunk.shape)}"
-            )
-        cfg = self.config
-        n = chunk.shape[0]
-        overlap = cfg.resolve_overlap(chunk.shape[-2])
-        steps = count.reshape(n)
-        raw = _raw_pair(prev_chunk.reshape(chunk.shape), chunk, cfg, overlap)
-        raw = torch.where(steps > 0, raw, torch.zeros_like(raw))
-        smoothed = ema.reshape(n).to(chunk.dtype).mul(cfg.ema).add_(raw, alpha=1.0 - cfg.ema)
-        if cfg.start == "debiased" and cfg.ema > 0.0:
-            # query k of the episode (0-based) is debiased by 1 - ema^k; k = 0 scores 0 anyway
-            k = steps.to(smoothed.dtype)
-            bias = 1.0 - torch.pow(torch.full_like(k, cfg.ema), k)
-            score = torch.where(k > 0, smoothed / bias.clamp_min(1e-12), smoothed)
-        else:
-            score = smoothed.clone()  # the EMA is stored too: no two entries share a tensor
-        return raw, smoothed, score
 
     def _reset(
         self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase
