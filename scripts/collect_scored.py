@@ -23,11 +23,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
-from torchrl.envs import TransformedEnv
 
 from vlafail_rl.calibration import ThresholdSet
 from vlafail_rl.detectors import LLMDStatistics
-from vlafail_rl.envs import ChunkConfig, ManiSkillEnv, get_task
+from vlafail_rl.envs import ChunkConfig, get_task
+from vlafail_rl.envs import make_env as make_suite_env
 from vlafail_rl.policies import FlowPolicyActor, load_policy
 from vlafail_rl.transforms import scored_transforms
 
@@ -64,8 +64,8 @@ def make_env(
 ):
     """The task's env with LLMD, ACC and FAIL built from the thresholds: ACC's settings are
     the ones they were calibrated with, and the statistics must be the calibration's."""
-    env = ManiSkillEnv(task, suite, chunk=chunk, seed=seed)
-    return TransformedEnv(env, scored_transforms(thresholds, stats))
+    env = make_suite_env(task, suite, chunk=chunk, seed=seed)  # with the suite's perturbations
+    return env.append_transform(scored_transforms(thresholds, stats))
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:

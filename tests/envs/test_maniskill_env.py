@@ -8,10 +8,16 @@ from pathlib import Path
 
 import pytest
 import torch
-from torchrl.envs import ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-from vlafail_rl.envs import ChunkConfig, ManiSkillEnv, chunk_to_ee_positions, list_suites
+from vlafail_rl.envs import (
+    ChunkConfig,
+    ManiSkillEnv,
+    chunk_to_ee_positions,
+    list_suites,
+    make_env,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -280,8 +286,9 @@ fixed noise) chose in one env for ManiSkill seeds 101, 202 and 303: grasps, and 
 after them (its provenance is in the file's metadata). Replayed open loop, no policy runs."""
 
 
-def _replay_chunks(env: ManiSkillEnv, chunks: dict, seed: int) -> torch.Tensor:
-    td = env.reset_with_seed(seed)
+def _replay_chunks(env: EnvBase, chunks: dict, seed: int) -> torch.Tensor:
+    env.seed_next_reset(seed)  # through the obs-noise transform too
+    td = env.reset()
     obs = [td["observation"]]
     for chunk in chunks[f"seed{seed}"]:
         td["action"] = chunk
@@ -300,12 +307,12 @@ def test_an_episode_does_not_depend_on_the_episodes_before_it(suite):
     from safetensors.torch import load_file
 
     chunks = load_file(str(POLICY_CHUNKS))
-    env = ManiSkillEnv("PickCube", suite, chunk=ChunkConfig(16, 8), seed=0)
+    env = make_env("PickCube", suite, chunk=ChunkConfig(16, 8), seed=0)
     _replay_chunks(env, chunks, 101)
     _replay_chunks(env, chunks, 202)
     after = _replay_chunks(env, chunks, 303)
     env.close()
-    fresh_env = ManiSkillEnv("PickCube", suite, chunk=ChunkConfig(16, 8), seed=0)
+    fresh_env = make_env("PickCube", suite, chunk=ChunkConfig(16, 8), seed=0)
     fresh = _replay_chunks(fresh_env, chunks, 303)
     fresh_env.close()
     torch.testing.assert_close(after, fresh, rtol=0, atol=0)

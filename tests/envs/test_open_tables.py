@@ -7,9 +7,9 @@ import torch
 
 from vlafail_rl.envs import (
     ChunkConfig,
-    ManiSkillEnv,
     get_suite,
     list_suites,
+    make_env,
     register_suite,
     register_task,
     unregister_suite,
@@ -59,7 +59,7 @@ def test_registered_maniskill_task_runs_with_the_actuation_suites():
     try:
         # its class takes none of the physical suites' kwargs: only actuation/sensing apply
         assert list_suites("PokeCube") == ["id", "obs-noise", "action-noise", "latency"]
-        env = ManiSkillEnv("PokeCube", "latency", chunk=ChunkConfig(16, 8), seed=0)
+        env = make_env("PokeCube", "latency", chunk=ChunkConfig(16, 8), seed=0)
         td = env.rollout(6)  # 48 steps = 6 queries: the episode ends at its length
         env.close()
         assert bool(td["next", "truncated"][-1]) and not bool(td["next", "truncated"][:-1].any())

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from vlafail_rl.data.demos import make_demo
-from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
+from vlafail_rl.envs import ChunkConfig, ManiSkillEnv, make_env
 
 pytestmark = pytest.mark.slow
 
@@ -82,7 +82,7 @@ def test_distractors_surround_the_object():
 
 
 def chunk_rollout(suite: str, queries: int = 3) -> tuple[torch.Tensor, torch.Tensor]:
-    env = ManiSkillEnv("PickCube", suite, chunk=ChunkConfig(16, 8), seed=4)
+    env = make_env("PickCube", suite, chunk=ChunkConfig(16, 8), seed=4)
     td = env.reset()
     obs, ee = [td["observation"]], [td["ee_pos"]]
     for k in range(queries):

@@ -93,15 +93,15 @@ class Episode:
 
 
 def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
-    from torchrl.envs import Compose, TransformedEnv
+    from torchrl.envs import Compose
 
     from vlafail_rl.calibration import ThresholdSet
     from vlafail_rl.detectors import LiveContext, LLMDStatistics
-    from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
+    from vlafail_rl.envs import ChunkConfig, make_env
     from vlafail_rl.transforms import FailureMonitor
 
     c = cfg_dict
-    env = ManiSkillEnv(
+    env = make_env(
         c["task"],
         c["suite"],
         chunk=ChunkConfig(c["H"], c["R"]),
@@ -121,7 +121,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     thresholds: ThresholdSet | None = c["thresholds"]
     if thresholds is not None:
         transforms.append(FailureMonitor(thresholds, detectors=c["fail_members"]))
-    return TransformedEnv(env, Compose(*transforms))
+    return env.append_transform(Compose(*transforms))  # after the suite's perturbations
 
 
 def _ray_collector(

@@ -4,6 +4,9 @@
   GPU-batched), fixed-horizon episodes, optional receding-horizon chunk execution.
 - :func:`list_suites` / :func:`get_suite` / :func:`get_task`: the ID and OOD suites by name;
   :func:`register_task` / :func:`register_suite` add your own.
+- :func:`make_env`: a task and suite as an env: the ``ManiSkillEnv`` plus the suite's
+  perturbation transforms (:class:`ObservationNoise`, :class:`ActionNoise`,
+  :class:`ActionLatency`; :func:`suite_transforms`), or the bare env where it perturbs nothing.
 - :func:`chunk_to_ee_positions`: a chunk's predicted absolute end-effector positions.
 
 Importing this package registers nothing with gymnasium; building an env does.
@@ -16,8 +19,11 @@ from vlafail_rl._lazy import lazy_exports
 __getattr__, __dir__ = lazy_exports(
     __name__,
     {
+        "ActionLatency": "perturbations",
+        "ActionNoise": "perturbations",
         "ChunkConfig": "chunking",
         "ManiSkillEnv": "maniskill",
+        "ObservationNoise": "perturbations",
         "SUITES": "registry",
         "SuiteSpec": "registry",
         "TASK_INSTRUCTIONS": "instructions",
@@ -28,10 +34,12 @@ __getattr__, __dir__ = lazy_exports(
         "get_task": "registry",
         "instructions_of": "instructions",
         "list_suites": "registry",
+        "make_env": "perturbations",
         "register_suite": "registry",
         "register_task": "registry",
         "register_tasks": "registry",
         "reset_with_fresh_contacts": "maniskill",
+        "suite_transforms": "perturbations",
         "unregister_suite": "registry",
         "unregister_task": "registry",
     },
@@ -41,8 +49,11 @@ __all__ = [
     "SUITES",
     "TASKS",
     "TASK_INSTRUCTIONS",
+    "ActionLatency",
+    "ActionNoise",
     "ChunkConfig",
     "ManiSkillEnv",
+    "ObservationNoise",
     "SuiteSpec",
     "TaskSpec",
     "chunk_to_ee_positions",
@@ -50,10 +61,12 @@ __all__ = [
     "get_task",
     "instructions_of",
     "list_suites",
+    "make_env",
     "register_suite",
     "register_task",
     "register_tasks",
     "reset_with_fresh_contacts",
+    "suite_transforms",
     "unregister_suite",
     "unregister_task",
 ]

@@ -21,6 +21,13 @@ they depend only on the env's own input and output):
 
 - ``query_ee_pos``: the end-effector position at query time (before the R actions);
 - ``chunk_ee_pos``: ``[*, H, 3]`` the chunk's predicted absolute end-effector positions.
+
+The env is the simulator only: the sensing and actuation perturbations of a suite
+(observation noise, action noise, latency) are TorchRL transforms
+(:mod:`vlafail_rl.envs.perturbations`) that :func:`~vlafail_rl.envs.make_env` appends. They
+hand the env the actions to run as ``actuated_action`` (``[*, R, D]``, or ``[*, D]``), which
+it executes in place of the chunk's first R actions; ``chunk_ee_pos`` is always computed from
+``action``, the policy's own chunk.
 """
 
 from __future__ import annotations
@@ -147,6 +154,8 @@ class ManiSkillEnv(EnvBase):
         render_backend: SAPIEN render backend (``"none"`` suffices for state observations).
         observation_key, pixels_key, ee_pos_key, ee_quat_key, success_key, seed_key,
         query_ee_pos_key, chunk_ee_pos_key: output key names.
+        actuated_action_key: the optional input entry of the actions to execute (written by
+            the actuation perturbations), in place of the chunk's first R actions.
         task_kwargs: extra keyword arguments of the task class.
         seed_schedule: explicit ManiSkill seeds for the successive episodes of a single env
             (e.g. a collection's assignment of episodes to workers); once used up, resets
@@ -159,6 +168,14 @@ class ManiSkillEnv(EnvBase):
             and rewards, about 4.7x faster per query on the CPU renderer
             (``benchmarks/bench_rgb.py``). A task whose dense reward reads the observation
             needs True.
+        external_perturbations: this env leaves a perturbing suite's observation noise,
+            action noise and latency to the transforms appended to it (as
+            :func:`~vlafail_rl.envs.make_env` does). False (the default) refuses such a suite,
+            so that nobody gets an unperturbed env by mistake.
+
+    Raises:
+        ValueError: for a suite that perturbs observations or actions, unless
+            ``external_perturbations``: build those with :func:`~vlafail_rl.envs.make_env`.
 
     Example:
         >>> env = ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0)
@@ -191,10 +208,12 @@ class ManiSkillEnv(EnvBase):
         seed_key: str = "episode_seed",
         query_ee_pos_key: str = "query_ee_pos",
         chunk_ee_pos_key: str = "chunk_ee_pos",
+        actuated_action_key: str = "actuated_action",
         task_kwargs: dict[str, Any] | None = None,
         seed_schedule: list[int] | None = None,
         end_on_success: bool = False,
         observe_every_step: bool = False,
+        external_perturbations: bool = False,
         horizon: int | None = None,
     ) -> None:
         if horizon is not None:
@@ -208,6 +227,16 @@ class ManiSkillEnv(EnvBase):
             episode_length = episode_length or horizon
         self.task_spec = get_task(task)
         self.suite_spec = get_suite(self.task_spec.name, suite, obs_mode)
+        if self.suite_spec.perturbs and not external_perturbations:
+            s = self.suite_spec
+            raise ValueError(
+                f"suite {s.name!r} perturbs observations or actions (obs_noise_std="
+                f"{s.obs_noise_std}, action_noise_std={s.action_noise_std}, action_latency="
+                f"{s.action_latency}), which ManiSkillEnv, the simulator only, does not apply: "
+                f"build the env with vlafail_rl.envs.make_env(task, {s.name!r}, ...), which "
+                "appends the suite's perturbation transforms"
+            )
+        self.external_perturbations = bool(external_perturbations)
         if sim_backend not in _SIM_BACKENDS:
             raise ValueError(f"sim_backend must be one of {_SIM_BACKENDS}, got {sim_backend!r}")
         if obs_mode not in _OBS_MODES:
@@ -244,6 +273,7 @@ class ManiSkillEnv(EnvBase):
             "seed": seed_key,
             "query_ee_pos": query_ee_pos_key,
             "chunk_ee_pos": chunk_ee_pos_key,
+            "actuated_action": actuated_action_key,
         }
         batch = (
             torch.Size([])
@@ -274,9 +304,6 @@ class ManiSkillEnv(EnvBase):
         self._seed_base = self._resolve_seed(seed)
         self._episode_count = torch.zeros(num_envs, dtype=torch.int64)
         self._elapsed = torch.zeros(num_envs, dtype=torch.int64)
-        self._noise_gen = torch.Generator(device=sim_device)
-        self._latency_buf: torch.Tensor | None = None
-        self._latency_fill = torch.zeros(num_envs, dtype=torch.bool, device=sim_device)
         self._last_seed = torch.zeros(num_envs, dtype=torch.int64)
         self._seed_override: int | None = None
         self._seed_schedule = list(seed_schedule or [])
@@ -407,8 +434,6 @@ class ManiSkillEnv(EnvBase):
         if isinstance(seed_arg, int):
             seeds[:] = seed_arg
         raw, _ = reset_with_fresh_contacts(self._env, seed=seed_arg, options=options)
-        self._noise_gen.manual_seed(int(seeds[0]) ^ 0x5EED)
-        self._latency_fill[idx.to(self._latency_fill.device)] = True
         self._last_seed[idx] = seeds
         obs = self._convert_obs(raw)
         info = self._env.get_info()
@@ -424,14 +449,8 @@ class ManiSkillEnv(EnvBase):
         chunk_pos: torch.Tensor | None = None,
     ) -> TensorDictBase:
         k = self.keys
-        observation = obs["observation"]
-        if self.suite_spec.obs_noise_std > 0:
-            noise = torch.randn(
-                observation.shape, generator=self._noise_gen, device=observation.device
-            )
-            observation = observation + self.suite_spec.obs_noise_std * noise
         out = {
-            k["observation"]: self._shape(observation),
+            k["observation"]: self._shape(obs["observation"]),
             k["ee_pos"]: self._shape(obs["ee_pos"]),
             k["ee_quat"]: self._shape(obs["ee_quat"]),
             k["success"]: self._shape(success.bool().reshape(self.num_envs, 1)),
@@ -458,24 +477,6 @@ class ManiSkillEnv(EnvBase):
             out["reward"] = self._shape(reward.float().reshape(self.num_envs, 1))
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
 
-    def _apply_actuation(self, action: torch.Tensor) -> torch.Tensor:
-        suite = self.suite_spec
-        if suite.action_noise_std > 0:
-            noise = torch.randn(action.shape, generator=self._noise_gen, device=action.device)
-            action = action + suite.action_noise_std * noise
-        if suite.action_latency > 0:
-            k = suite.action_latency
-            if self._latency_buf is None:
-                self._latency_buf = action.new_zeros((k, *action.shape))
-            fill = self._latency_fill.to(action.device)
-            if bool(fill.any()):  # after a reset the queue holds the first action
-                self._latency_buf[:, fill] = action[fill]
-                self._latency_fill[:] = False
-            delayed = self._latency_buf[0].clone()
-            self._latency_buf = torch.cat([self._latency_buf[1:], action.unsqueeze(0)])
-            action = delayed
-        return action
-
     def _sim_step(
         self, action: torch.Tensor, observe: bool = True
     ) -> tuple[Any, torch.Tensor, torch.Tensor]:
@@ -483,7 +484,7 @@ class ManiSkillEnv(EnvBase):
         never read) skips ManiSkill's observation, i.e. the camera render with rgb: the same
         physics, info and reward calls as ``env.step``, in its order; returns ``raw=None``."""
         self._scheduled_unused = None
-        action = self._apply_actuation(action.to(self._env.device).reshape(self.num_envs, -1))
+        action = action.to(self._env.device).reshape(self.num_envs, -1)
         self._elapsed += 1
         if observe:
             raw, reward, _terminated, _truncated, info = self._env.step(action)
@@ -498,8 +499,10 @@ class ManiSkillEnv(EnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action")
+        # the actions to run, where a perturbation transform has changed them
+        actuated = tensordict.get(self.keys["actuated_action"], None)
         if self.chunk is None:
-            raw, reward, success = self._sim_step(action)
+            raw, reward, success = self._sim_step(action if actuated is None else actuated)
             return self._pack(self._convert_obs(raw), success, reward, reset=False)
         if action.shape[-2:] != (self.chunk.chunk_length, self.action_dim):
             raise ValueError(
@@ -507,6 +510,15 @@ class ManiSkillEnv(EnvBase):
                 f"{(*self.batch_size, self.chunk.chunk_length, self.action_dim)} (H, D)"
             )
         chunk = action.reshape(self.num_envs, self.chunk.chunk_length, self.action_dim)
+        if actuated is None:
+            executed = chunk
+        elif actuated.shape[-2:] != (self.chunk.executed, self.action_dim):
+            raise ValueError(
+                f"{self.keys['actuated_action']} has shape {tuple(actuated.shape)}; expected "
+                f"{(*self.batch_size, self.chunk.executed, self.action_dim)} (R, D)"
+            )
+        else:
+            executed = actuated.reshape(self.num_envs, self.chunk.executed, self.action_dim)
         query_pos = self._env.agent.tcp.pose.p.float().to(chunk.device)
         chunk_pos = chunk_to_ee_positions(
             chunk, query_pos, self.control_mode, self._delta_scale.to(chunk.device)
@@ -516,7 +528,7 @@ class ManiSkillEnv(EnvBase):
         for i in range(self.chunk.executed):
             # only the query's last observation is read: with rgb, render only that one
             observe = i == last or self.obs_mode != "rgb" or self.observe_every_step
-            raw, reward, success = self._sim_step(chunk[:, i], observe=observe)
+            raw, reward, success = self._sim_step(executed[:, i], observe=observe)
             total += reward.cpu().float()
         return self._pack(
             self._convert_obs(raw),
@@ -534,10 +546,29 @@ class ManiSkillEnv(EnvBase):
         return self.episode_length
 
     # ------------------------------------------------------------------------- helpers
+    def seed_next_reset(self, episode_seed: int) -> None:
+        """Makes the next reset (of every env) the episode of ManiSkill seed ``episode_seed``,
+        also when it comes through the transforms around this env: ``env.seed_next_reset(s);
+        env.reset()`` on a :func:`~vlafail_rl.envs.make_env` env; later resets continue the
+        usual seed sequence."""
+        self._seed_override = int(episode_seed)
+
     def reset_with_seed(self, episode_seed: int) -> TensorDictBase:
         """Resets (every env) to the episode of ManiSkill seed ``episode_seed``, e.g. to replay
-        a stored demonstration or rollout; later resets continue the usual seed sequence."""
-        self._seed_override = int(episode_seed)
+        a stored demonstration or rollout; later resets continue the usual seed sequence.
+
+        Raises:
+            RuntimeError: with ``external_perturbations``: this reset would bypass the
+                perturbation transforms (reseeding, observation noise, the latency queue);
+                call ``seed_next_reset`` then ``reset()`` on the transformed env.
+        """
+        if self.external_perturbations and self.suite_spec.perturbs:
+            raise RuntimeError(
+                f"reset_with_seed on the ManiSkillEnv of suite {self.suite_spec.name!r} would "
+                "bypass its perturbation transforms; call env.seed_next_reset(seed) and then "
+                "env.reset() on the env make_env returned"
+            )
+        self.seed_next_reset(episode_seed)
         return self.reset()
 
     def chunk_positions(self, chunk: torch.Tensor, ee_pos: torch.Tensor) -> torch.Tensor:

@@ -3,8 +3,10 @@
 A *task* is one of the six tabletop tasks; a *suite* is a named, seeded, deterministic
 setting of it: ``id`` (the training distribution) or an OOD perturbation from one of its
 families. Physical perturbations (layout, object, scene) are task options of
-:mod:`vlafail_rl.envs.tasks`; actuation and sensing perturbations are applied by
-:class:`~vlafail_rl.envs.ManiSkillEnv` around the simulator with their own seeded generator.
+:mod:`vlafail_rl.envs.tasks`; actuation and sensing perturbations are TorchRL transforms
+around the simulator (:mod:`vlafail_rl.envs.perturbations`), with their own seeded
+generators, which :func:`~vlafail_rl.envs.make_env` appends to the
+:class:`~vlafail_rl.envs.ManiSkillEnv`.
 
 | suite | family | what changes |
 |---|---|---|
@@ -109,6 +111,13 @@ class SuiteSpec:
     """ManiSkill ``sim_config`` overrides (e.g. ``{"sim_freq": 50}``), passed to ``gym.make``."""
     tasks: frozenset[str] | None = None
     """The tasks it applies to (None: every task whose ``suite_kwargs`` allow its kwargs)."""
+
+    @property
+    def perturbs(self) -> bool:
+        """Whether it perturbs observations or actions (noise, latency): such a suite needs
+        the transforms of :func:`vlafail_rl.envs.perturbations.suite_transforms`, which
+        :func:`~vlafail_rl.envs.make_env` appends."""
+        return self.obs_noise_std > 0 or self.action_noise_std > 0 or self.action_latency > 0
 
     @property
     def is_id(self) -> bool:
@@ -321,8 +330,9 @@ def register_suite(
         description: one line for ``vlafail suites`` and the report.
         task_kwargs: keyword arguments of the task class (e.g. ``{"mass_scale": 2.0}``).
         sim_config: ManiSkill ``sim_config`` overrides for ``gym.make``.
-        obs_noise_std, action_noise_std, action_latency: perturbations ManiSkillEnv applies
-            around the simulator with its own seeded generator.
+        obs_noise_std, action_noise_std, action_latency: perturbations applied around the
+            simulator by the transforms :func:`~vlafail_rl.envs.make_env` appends
+            (:mod:`vlafail_rl.envs.perturbations`), with their own seeded generators.
         tasks: the tasks it applies to (None: all whose accepted kwargs allow it).
         replace: allow replacing a registered suite of that name.
 

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 
 from vlafail_rl._progress import progress as progress_bar
-from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
+from vlafail_rl.envs import ChunkConfig, make_env
 from vlafail_rl.policies.flow import ChunkedFlowPolicy, NoiseMode
 from vlafail_rl.policies.interface import ChunkedPolicy
 from vlafail_rl.policies.module import FlowPolicyActor, as_chunked_policy
@@ -42,7 +42,7 @@ def evaluate_success(
 
     The evaluation seeds (``seed`` onwards) are disjoint from the demonstration seeds (which
     start at 0) by default. A policy with an image encoder (``config.image_size > 0``) is
-    evaluated in ``ManiSkillEnv(obs_mode="rgb")``, whose camera images the actor resizes to
+    evaluated in ``make_env(..., obs_mode="rgb")``, whose camera images the actor resizes to
     the policy's ``image_size``; ``render_backend`` defaults to ``"cpu"`` there (SAPIEN's
     renderer on any Vulkan device, lavapipe included) and to ``"none"`` for state policies.
     Any :class:`~vlafail_rl.policies.ChunkedPolicy` works (an image policy reads ``pixels``).
@@ -51,7 +51,7 @@ def evaluate_success(
     obs_mode = "rgb" if "pixels" in c.in_keys else "state"
     if render_backend is None:
         render_backend = "cpu" if obs_mode == "rgb" else "none"
-    env = ManiSkillEnv(
+    env = make_env(  # the ManiSkillEnv plus the suite's noise/latency transforms
         task,
         suite,
         chunk=ChunkConfig(c.chunk_length, c.executed),
