@@ -127,8 +127,14 @@ class ObservationNoise(_NoiseStream, Transform):
         seed_xor: XOR-ed with the episode seed to seed the generator (``0x5EED``).
 
     Example:
+        >>> from vlafail_rl.envs import ManiSkillEnv
         >>> env = TransformedEnv(ManiSkillEnv("PickCube", seed=0), ObservationNoise(0.01))
-        >>> td = env.reset()  # td["observation"] carries std-0.01 noise
+        >>> td = env.reset()
+        >>> env.base_env.seed_next_reset(int(td["episode_seed"]))  # the same episode, unperturbed
+        >>> plain = env.base_env.reset()["observation"]
+        >>> 0.002 < float((td["observation"] - plain).std()) < 0.02
+        True
+        >>> env.close()
     """
 
     def __init__(
@@ -216,11 +222,15 @@ class ActionNoise(_NoiseStream, _Actuation):
         seed_xor: XOR-ed with the episode seed to seed the generator (``0x5EED``).
 
     Example:
+        >>> from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
         >>> env = TransformedEnv(
         ...     ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0),  # suite "id"
         ...     ActionNoise(0.25, executed=8),
         ... )
         >>> td = env.rollout(2)  # each query runs its chunk's first 8 actions plus noise
+        >>> td["action"].shape  # the policy's chunks, as they were
+        torch.Size([2, 16, 4])
+        >>> env.close()
     """
 
     def __init__(
@@ -282,6 +292,7 @@ class ActionLatency(_Actuation):
         fill_key: the entry marking a queue to fill with the next action (``"latency_fill"``).
 
     Example:
+        >>> from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
         >>> env = TransformedEnv(
         ...     ManiSkillEnv("PickCube", chunk=ChunkConfig(16, 8), seed=0),  # suite "id"
         ...     ActionLatency(2, executed=8),
@@ -289,6 +300,9 @@ class ActionLatency(_Actuation):
         >>> td = env.rollout(2)
         >>> td["next", "latency_queue"].shape  # the last 2 actions of each query, still to run
         torch.Size([2, 2, 4])
+        >>> torch.equal(td["next", "latency_queue"][0], td["action"][0, 6:8])
+        True
+        >>> env.close()
     """
 
     def __init__(
@@ -429,6 +443,7 @@ def suite_transforms(
         observation_key, seed_key, action_key, actuated_key: the env's entry names.
 
     Example:
+        >>> from vlafail_rl.envs import ChunkConfig, get_suite
         >>> suite_transforms(get_suite("PickCube", "latency"), ChunkConfig(16, 8))
         [ActionLatency(steps=2, executed=8)]
     """
@@ -476,10 +491,11 @@ def make_env(
             ``seed``, ``obs_mode``, ...).
 
     Example:
+        >>> from vlafail_rl.envs import ChunkConfig
         >>> env = make_env("PickCube", "latency", chunk=ChunkConfig(16, 8), seed=0)
-        >>> env.transform
-        Compose(
-            ActionLatency(steps=2, executed=8))
+        >>> list(env.transform)
+        [ActionLatency(steps=2, executed=8)]
+        >>> env.close()
     """
     from vlafail_rl.envs.maniskill import ManiSkillEnv
 
