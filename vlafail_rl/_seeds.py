@@ -24,6 +24,7 @@ import json
 import numpy as np
 
 __all__ = [
+    "PERTURBATION_SALT",
     "baseline_episode_seed",
     "collection_episode_seed",
     "env_episode_seed",
@@ -36,7 +37,8 @@ __all__ = [
 _MASK = 0xFFFFFFFF
 _COLLECTION_SALT = 7
 _BASELINE_SALT = 0xBA5E
-_PERTURBATION_SALT = 0x5EED
+PERTURBATION_SALT = 0x5EED
+"""XOR-ed with an episode's ManiSkill seed to seed a suite's noise in that episode."""
 
 
 def mix(*parts: int) -> int:
@@ -79,6 +81,6 @@ def unseeded_episode_seed(env: int, count: int) -> int:
     return mix(env, count)
 
 
-def perturbation_seed(episode_seed: int) -> int:
+def perturbation_seed(episode_seed: int, salt: int = PERTURBATION_SALT) -> int:
     """The seed of a suite's observation / action noise in one episode."""
-    return int(episode_seed) ^ _PERTURBATION_SALT
+    return int(episode_seed) ^ int(salt)

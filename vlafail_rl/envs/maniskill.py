@@ -44,6 +44,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from vlafail_rl._seeds import env_episode_seed
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
 from vlafail_rl.envs.registry import SuiteSpec, TaskSpec, get_suite, get_task, register_tasks
 
@@ -122,12 +123,6 @@ def reset_with_fresh_contacts(
         base._reconfig_counter += 1
     return env.reset(
         seed=seed, options={k: v for k, v in (options or {}).items() if k != "reconfigure"}
-    )
-
-
-def _episode_seed(base: int, env: int, count: int) -> int:
-    return int(
-        np.random.SeedSequence([base & 0xFFFFFFFF, env, count]).generate_state(1)[0] % (2**31)
     )
 
 
@@ -336,7 +331,7 @@ class ManiSkillEnv(EnvBase):
         self.action_spec = Bounded(
             low=low.expand(shape).clone(), high=high.expand(shape).clone(), shape=shape
         )
-        raw_obs, _ = self._env.reset(seed=_episode_seed(abs(self._seed_base), 0, 2**31))
+        raw_obs, _ = self._env.reset(seed=env_episode_seed(abs(self._seed_base), 0, 2**31))
         obs = self._convert_obs(raw_obs)
         k = self.keys
         specs: dict[str, Any] = {
@@ -412,7 +407,7 @@ class ManiSkillEnv(EnvBase):
         mask = None if tensordict is None else tensordict.get("_reset", None)
         idx = self._env_index(mask)
         seeds = torch.tensor(
-            [_episode_seed(self._seed_base, int(i), int(self._episode_count[i])) for i in idx]
+            [env_episode_seed(self._seed_base, int(i), int(self._episode_count[i])) for i in idx]
         )
         if self._seed_override is not None:
             seeds[:] = self._seed_override

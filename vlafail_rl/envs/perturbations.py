@@ -38,6 +38,8 @@ from tensordict.utils import NestedKey
 from torchrl.data import Categorical, Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, Transform, TransformedEnv
 
+from vlafail_rl._seeds import PERTURBATION_SALT, perturbation_seed
+
 if TYPE_CHECKING:
     from vlafail_rl.envs.chunking import ChunkConfig
     from vlafail_rl.envs.registry import SuiteSpec, TaskSpec
@@ -51,7 +53,7 @@ __all__ = [
     "suite_transforms",
 ]
 
-NOISE_SEED_XOR = 0x5EED
+NOISE_SEED_XOR = PERTURBATION_SALT
 """An episode's noise generators are seeded with ``episode_seed ^ NOISE_SEED_XOR``."""
 
 
@@ -98,7 +100,7 @@ class _NoiseStream:
         mask = _reset_mask(tensordict, tensordict_reset.batch_size)
         if mask is not None and bool(mask.any()):
             seeds = seeds[mask.to(seeds.device)]
-        self._seed = int(seeds[0]) ^ self.seed_xor
+        self._seed = perturbation_seed(int(seeds[0]), self.seed_xor)
         self._generator = None  # made on the device of the next draw, with this seed
 
     def _randn(self, shape: Sequence[int], device: torch.device) -> torch.Tensor:
