@@ -123,16 +123,30 @@ def test_toy_detector_reaches_collection_calibration_evaluation_and_report(toy, 
 def test_the_registry_names_live_transforms_by_import_path_and_refuses_bad_ones():
     """The pure registry imports no TorchRL: the built-in live detectors name their transform
     factories by import path, resolved when a collection env is built."""
-    from vlafail_rl.detectors import LiveContext, get_detector
+    from vlafail_rl.detectors import ACCConfig, LiveContext, get_detector
     from vlafail_rl.detectors.registry import Detector
     from vlafail_rl.transforms import ACCScore
 
     acc = get_detector("acc")
     assert acc.make_live == "vlafail_rl.transforms.live:acc_transform"
-    t = acc.live_transform(LiveContext(8, 16, None, {"v_min": 0.02, "ema": 0.8}))
-    assert isinstance(t, ACCScore) and (t.config.v_min, t.config.ema) == (0.02, 0.8)
+    want = ACCConfig(8, overlap=4, v_min=0.02, ema=0.8, start="debiased")
+    t = acc.live_transform(LiveContext(8, 16, None, acc=want))
+    assert isinstance(t, ACCScore) and t.config == want
+    assert acc.live_transform(LiveContext(8, 16)).config == ACCConfig(8)  # ACC's defaults
     with pytest.raises(ValueError, match=r"'package\.module:function'"):
         Detector("bad", "Bad", "live", live_key="bad_score", make_live="no_colon")
     missing = Detector("gone", "Gone", "live", live_key="g", make_live="vlafail_rl.transforms:nope")
     with pytest.raises(ValueError, match="names no function"):
         missing.live_transform(LiveContext(8, 16))
+
+
+def test_live_context_still_reads_acc_settings_as_a_dict_with_a_deprecation_warning():
+    from vlafail_rl.detectors import ACCConfig, LiveContext
+
+    with pytest.warns(DeprecationWarning, match="acc=ACCConfig"):
+        ctx = LiveContext(8, 16, None, {"v_min": 0.02, "ema": 0.8})
+    assert ctx.acc == ACCConfig(8, v_min=0.02, ema=0.8)
+    with pytest.warns(DeprecationWarning, match="LiveContext.acc "):
+        assert ctx.acc_settings == {"v_min": 0.02, "ema": 0.8, "start": "zero"}
+    with pytest.raises(ValueError, match="executed=8"):
+        LiveContext(8, 16, acc=ACCConfig(4))

@@ -115,7 +115,7 @@ def test_acc_ablation_variants_follow_the_definition():
     cfg = PipelineConfig(acc=acc)
     chunks = torch.randn(6, 16, 3, generator=torch.Generator().manual_seed(0)).double().cumsum(1)
     grid = acc_grid(cfg, {"v_min": 0.02})  # 0.02: what the demonstration rule gave
-    out = _acc_variants(cfg, chunks, 8, 1e-2, grid)
+    out = _acc_variants(cfg, chunks, cfg.acc.config(8, 0.02), grid)
     names = {g["name"] for g in grid}
     assert len(names) == 2 * 2 * 2  # v_min x EMA factor x start
     # O = 8 = H - R is the default ACC

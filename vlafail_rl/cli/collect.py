@@ -4,11 +4,21 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
+
+import tyro
 
 from vlafail_rl._io import check_output_file
 from vlafail_rl.data.config import CollectConfig
+from vlafail_rl.detectors.acc_config import ACCConfig
 
-Collect = CollectConfig
+
+@dataclass
+class Collect(CollectConfig):
+    __doc__ = CollectConfig.__doc__
+
+    acc: Annotated[ACCConfig | None, tyro.conf.Suppress] = None
+    """No flag: the command line sets ACC by --v-min, --acc-ema and --acc-start."""
 
 
 def main_collect(cmd: CollectConfig) -> None:

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vlafail_rl.data.config import SyntheticConfig
+from vlafail_rl.detectors.acc_config import ACCConfig
 
 if TYPE_CHECKING:
     from vlafail_rl.data.synthetic import SyntheticRollouts
@@ -38,9 +39,9 @@ class SyntheticDemo:
     """Test episodes (failures at the config's failure rate)."""
     cp_alpha: float = 0.05
     """Conformal significance level."""
-    v_min: float = 1e-3
+    v_min: float = ACCConfig.v_min
     """ACC velocity floor."""
-    acc_ema: float = 0.9
+    acc_ema: float = ACCConfig.ema
     """ACC smoothing factor."""
     lam: float = 1e-6
     """LLMD covariance ridge."""
@@ -57,7 +58,7 @@ class SyntheticDemo:
     def _score(self, stats: Any, roll: SyntheticRollouts) -> tuple[list[Any], list[Any]]:
         import numpy as np
 
-        from vlafail_rl.detectors import ACCConfig, ACCState, acc_step
+        from vlafail_rl.detectors import ACCState, acc_step
 
         cfg = ACCConfig(executed=self.world.executed, v_min=self.v_min, ema=self.acc_ema)
         llmd, acc = [], []

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
+from vlafail_rl.detectors.acc_config import EMA_STARTS, ACCConfig
+
 __all__ = [
     "ACC_STARTS",
     "BACKENDS",
@@ -25,7 +27,7 @@ __all__ = [
 BACKENDS = ("process", "ray")
 PROTOCOLS = ("fixed-horizon", "end-on-success")
 """Episode protocols (see :mod:`vlafail_rl.data.protocols`)."""
-ACC_STARTS = ("zero", "debiased")
+ACC_STARTS = EMA_STARTS
 """ACC's EMA starts (see :func:`vlafail_rl.detectors.acc_scores`)."""
 RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
 OBS_MODES = ("state", "rgb")
@@ -140,13 +142,13 @@ class CollectConfig:
     v_min: float | None = None
     """ACC's velocity floor (metres): below it, a chunk's motion range counts as this. None:
     the value the --thresholds were calibrated with, else the rule from the --demos (the
-    pipeline's default), else 1 mm (with a warning)."""
+    pipeline's default), else ACC's default (with a warning)."""
     acc_ema: float | None = None
     """ACC's smoothing factor (the EMA weight of the previous score; 0: raw scores). None:
-    the --thresholds' value, else 0.9."""
+    the --thresholds' value, else ACC's default."""
     acc_start: Literal["zero", "debiased"] | None = None
     """ACC's EMA start: zero (the paper's equation) or debiased (divided by 1 - ema^k). None:
-    the --thresholds' value, else zero."""
+    the --thresholds' value, else ACC's default."""
     demos: Path | None = None
     """Demonstrations the policy was trained on: ACC's v_min then follows the pipeline's rule
     (the median span of their moving overlap windows), unless --v-min or --thresholds set it."""
@@ -167,6 +169,10 @@ class CollectConfig:
     ray_address: str | None = None
     """With --backend ray: address of a running Ray cluster (e.g. 10.0.0.1:6379 or auto);
     None starts a local Ray instance with --workers CPUs."""
+    acc: ACCConfig | None = None
+    """ACC's settings as one object (what the pipeline passes; no command-line flag): used as
+    they are, instead of v_min, acc_ema and acc_start (which must then be None); its
+    ``executed`` must be the collection's R."""
 
     def __post_init__(self) -> None:
         if self.v_min is not None and (
@@ -204,6 +210,16 @@ class CollectConfig:
             raise ValueError(
                 f"ray_address={self.ray_address!r} needs backend='ray', got {self.backend!r}"
             )
+        if self.acc is not None:
+            if not isinstance(self.acc, ACCConfig):
+                raise ValueError(f"acc must be an ACCConfig or None, got {self.acc!r}")
+            given = [n for n in ("v_min", "acc_ema", "acc_start") if getattr(self, n) is not None]
+            if given:
+                raise ValueError(f"give acc or {', '.join(given)}, not both")
+            if self.executed is not None and self.acc.executed != self.executed:
+                raise ValueError(
+                    f"acc.executed={self.acc.executed} differs from executed={self.executed}"
+                )
         if self.noise not in ("fixed", "parallel"):
             raise ValueError(
                 f"noise must be 'fixed' or 'parallel' (reproducible), got {self.noise!r}"

@@ -50,6 +50,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 from vlafail_rl.data.config import BACKENDS, RAY_INSTALL_HINT, CollectConfig  # noqa: E402
+from vlafail_rl.detectors.acc_config import ACCConfig  # noqa: E402
 
 _STEP_KEYS = {
     "observation": "observation",
@@ -114,7 +115,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
     # so workers (Ray nodes included) need no shared file system and read no file.
     stats: LLMDStatistics = c["stats"]
     stats.check_compatible(fingerprint=c["fingerprint"])
-    ctx = LiveContext(c["R"], c["H"], stats, c["acc"])
+    ctx = LiveContext(c["R"], c["H"], stats, acc=c["acc"])
     # The live detectors travel with the config (a worker process has only the built-ins
     # registered); FAIL's alarm follows them.
     transforms = [d.live_transform(ctx) for d in c["live"]]
@@ -249,10 +250,10 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     obs_mode, image_size = check_env_inputs(policy, cfg.obs_mode, cfg.image_size, cfg.ckpt)
     get_suite(cfg.task, cfg.suite, obs_mode)  # visual suites need an image policy
     executed_for(cfg, policy)
-    cfg = resolve_acc(cfg, policy)
+    acc = resolve_acc(cfg, policy)
     c = policy
-    stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"])
-    store_meta = collection_meta(cfg, spec.name, c, meta, stats)
+    stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"], acc)
+    store_meta = collection_meta(cfg, spec.name, c, meta, stats, acc)
     store_meta.update(obs_mode=obs_mode, image_size=str(image_size))
     if thresholds is not None:
         store_meta["thresholds"] = thresholds.digest()
@@ -265,28 +266,32 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
         if todo:
             _check_resources(cfg, policy, store_meta, len(todo))
             _collect(
-                cfg, policy, stats, thresholds, meta["fingerprint"], store_meta, todo, progress
+                cfg, policy, acc, stats, thresholds, meta["fingerprint"], store_meta, todo, progress
             )
     return out
 
 
-def resolve_acc(cfg: CollectConfig, policy: Any) -> CollectConfig:
-    """``cfg`` with ACC's ``v_min``, ``acc_ema`` and ``acc_start`` set where they are None.
+def resolve_acc(cfg: CollectConfig, policy: Any) -> ACCConfig:
+    """ACC's settings of a collection, as one :class:`~vlafail_rl.detectors.ACCConfig` at the
+    collection's R (:func:`executed_for`).
 
-    Each comes from the first that has it: the value given; the thresholds file (the
-    settings it was calibrated with, so its alarms mean what calibration measured); for
-    ``v_min``, the demonstration rule on ``cfg.demos`` (what the pipeline uses); else ACC's
-    defaults (``v_min`` 1 mm, with a warning: that floor inflates the scores of a robot
-    holding still, and the benchmark found it worse for FAIL on every task).
+    ``cfg.acc``, when given, is used as it is (its R must be the collection's). Otherwise
+    each of ``v_min``, ``acc_ema`` and ``acc_start`` comes from the first that has it: the
+    value given; the thresholds file (the settings it was calibrated with, so its alarms mean
+    what calibration measured); for ``v_min``, the demonstration rule on ``cfg.demos`` (what
+    the pipeline uses); else ACC's defaults (for ``v_min`` with a warning: that floor inflates
+    the scores of a robot holding still, and the benchmark found it worse for FAIL on every
+    task).
 
     Raises:
-        FileNotFoundError, ValueError: naming the file, for unreadable thresholds or demos.
+        FileNotFoundError, ValueError: naming the file, for unreadable thresholds or demos, or
+            a ``cfg.acc`` at another R.
     """
-    from dataclasses import fields, replace
-
-    from vlafail_rl.detectors import ACCConfig
-
-    default = {f.name: f.default for f in fields(ACCConfig)}
+    r = executed_for(cfg, policy)
+    if cfg.acc is not None:
+        if cfg.acc.executed != r:
+            raise ValueError(f"acc.executed={cfg.acc.executed}, but the collection's R is {r}")
+        return cfg.acc
     bound: dict[str, Any] = {}
     if cfg.thresholds is not None and None in (cfg.v_min, cfg.acc_ema, cfg.acc_start):
         from vlafail_rl.calibration import ThresholdSet
@@ -303,18 +308,18 @@ def resolve_acc(cfg: CollectConfig, policy: Any) -> CollectConfig:
     elif v_min is None and cfg.demos is not None:
         from vlafail_rl.data.demos import vmin_from_dataset
 
-        v_min = vmin_from_dataset(cfg.demos, policy.chunk_length, executed_for(cfg, policy))
+        v_min = vmin_from_dataset(cfg.demos, policy.chunk_length, r)
         logger.info("ACC v_min %.4g m: the demonstration rule on %s", v_min, cfg.demos)
     elif v_min is None:
-        v_min = float(default["v_min"])
+        v_min = ACCConfig.v_min
         logger.warning(
             "ACC v_min: %g m, ACC's bare default (no --v-min, --thresholds or --demos); pass "
             "--demos with the policy's demonstrations for the rule the pipeline uses",
             v_min,
         )
-    ema = cfg.acc_ema if cfg.acc_ema is not None else bound.get("ema", default["ema"])
-    start = cfg.acc_start if cfg.acc_start is not None else bound.get("start", default["start"])
-    return replace(cfg, v_min=float(v_min), acc_ema=float(ema), acc_start=str(start))
+    ema = cfg.acc_ema if cfg.acc_ema is not None else bound.get("ema", ACCConfig.ema)
+    start = cfg.acc_start if cfg.acc_start is not None else bound.get("start", ACCConfig.start)
+    return ACCConfig(executed=r, v_min=float(v_min), ema=float(ema), start=str(start))
 
 
 def episode_file_bytes(policy: Any, queries: int, obs_mode: str, image_size: int) -> int:
@@ -374,7 +379,12 @@ def executed_for(cfg: CollectConfig, policy: Any) -> int:
 
 
 def collection_meta(
-    cfg: CollectConfig, task: str, policy: Any, ckpt_meta: dict[str, Any], stats: Any
+    cfg: CollectConfig,
+    task: str,
+    policy: Any,
+    ckpt_meta: dict[str, Any],
+    stats: Any,
+    acc: ACCConfig,
 ) -> dict[str, str]:
     """What every episode file of a collection records about how it was collected."""
     import vlafail_rl
@@ -390,20 +400,21 @@ def collection_meta(
         "protocol": cfg.protocol,
         "base_seed": str(cfg.seed),
         "llmd_stats": stats.digest(),
-        "acc": json.dumps(acc_settings(cfg, policy), sort_keys=True),
+        "acc": json.dumps(acc_settings(acc, policy.chunk_length), sort_keys=True),
         "thresholds": "none",
         "vlafail_rl": vlafail_rl.__version__,
     }
 
 
-def acc_settings(cfg: CollectConfig, policy: Any) -> dict[str, Any]:
-    """The ACC settings scores (and so thresholds) depend on."""
+def acc_settings(acc: ACCConfig, chunk_length: int) -> dict[str, Any]:
+    """The ACC settings scores (and so thresholds) depend on, as the episodes' ``acc``
+    metadata and a thresholds file's ``bound_to.acc`` record them (chunks of ``chunk_length``)."""
     return {
-        "chunk_length": policy.chunk_length,
-        "executed": executed_for(cfg, policy),
-        "v_min": cfg.v_min,
-        "ema": cfg.acc_ema,
-        "start": cfg.acc_start,
+        "chunk_length": chunk_length,
+        "executed": acc.executed,
+        "v_min": acc.v_min,
+        "ema": acc.ema,
+        "start": acc.start,
     }
 
 
@@ -429,7 +440,9 @@ def threshold_binding(episode_meta: dict[str, str]) -> dict[str, Any]:
         ) from None
 
 
-def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> tuple[Any, Any]:
+def _load_detector_inputs(
+    cfg: CollectConfig, policy: Any, fingerprint: str, acc: ACCConfig
+) -> tuple[Any, Any]:
     from vlafail_rl.calibration import ThresholdSet
     from vlafail_rl.detectors import LLMDStatistics
 
@@ -448,7 +461,7 @@ def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> 
         "task": get_task(cfg.task).name,
         "checkpoint": fingerprint,
         "llmd_stats": stats.digest(),
-        "acc": acc_settings(cfg, c),
+        "acc": acc_settings(acc, c.chunk_length),
         "noise": cfg.noise,
         "protocol": cfg.protocol,
     }
@@ -461,6 +474,7 @@ def _load_detector_inputs(cfg: CollectConfig, policy: Any, fingerprint: str) -> 
 def _collect(
     cfg: CollectConfig,
     policy: Any,
+    acc: ACCConfig,
     stats: Any,
     thresholds: Any,
     fingerprint: str,
@@ -488,11 +502,11 @@ def _collect(
         "task": get_task(store_meta["task"]),
         "suite": get_suite(store_meta["task"], cfg.suite, store_meta["obs_mode"]),
         "H": c.chunk_length,
-        "R": executed_for(cfg, c),
+        "R": acc.executed,
         "stats": stats,
         "fingerprint": fingerprint,
         "thresholds": thresholds,
-        "acc": {"v_min": cfg.v_min, "ema": cfg.acc_ema, "start": cfg.acc_start},
+        "acc": acc,
         "protocol": cfg.protocol,
         "obs_mode": store_meta["obs_mode"],
         "live": detectors("live"),

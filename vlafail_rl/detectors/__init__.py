@@ -14,10 +14,10 @@ from vlafail_rl._lazy import lazy_exports
 __getattr__, __dir__ = lazy_exports(
     __name__,
     {
-        "ACCConfig": "acc",
+        "ACCConfig": "acc_config",
         "ACCState": "acc",
         "Detector": "registry",
-        "EMA_STARTS": "acc",
+        "EMA_STARTS": "acc_config",
         "LLMDAccumulator": "llmd",
         "LLMDStatistics": "llmd",
         "LiveContext": "registry",

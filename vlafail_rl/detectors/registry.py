@@ -29,9 +29,12 @@ the live entries to its worker processes, so with ``workers > 1`` a live detecto
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
+
+from vlafail_rl.detectors.acc_config import ACCConfig
 
 __all__ = [
     "Detector",
@@ -53,13 +56,47 @@ _KINDS = ("live", "replay", "fused", "control")
 
 @dataclass(frozen=True)
 class LiveContext:
-    """What a live detector's transform factory may use (built once per collection env)."""
+    """What a live detector's transform factory may use (built once per collection env).
+
+    ``acc`` is ACC's settings at the collection's R (None: ACC's defaults at ``executed``).
+    A dict in its place (the ``acc_settings`` of earlier versions: ``v_min``, ``ema``,
+    ``start``) is converted with a DeprecationWarning.
+    """
 
     executed: int
     chunk_length: int
     llmd_stats: Any = None
-    acc_settings: dict[str, Any] = field(default_factory=dict)
-    """ACC's ``v_min``, smoothing factor ``ema`` and EMA ``start``."""
+    acc: ACCConfig | None = None
+
+    def __post_init__(self) -> None:
+        acc = self.acc
+        if isinstance(acc, dict):
+            warnings.warn(
+                "LiveContext's ACC settings as a dict are deprecated and will be refused in "
+                "0.3; pass acc=ACCConfig(...)",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+            acc = ACCConfig(self.executed, **acc)
+        elif acc is None:
+            acc = ACCConfig(self.executed)
+        if not isinstance(acc, ACCConfig) or acc.executed != self.executed:
+            raise ValueError(
+                f"LiveContext.acc must be an ACCConfig at executed={self.executed}, got {acc!r}"
+            )
+        object.__setattr__(self, "acc", acc)
+
+    @property
+    def acc_settings(self) -> dict[str, Any]:
+        """Deprecated: ACC's ``v_min``, ``ema`` and ``start`` as a dict; use :attr:`acc`."""
+        warnings.warn(
+            "LiveContext.acc_settings is deprecated and will be removed in 0.3; use "
+            "LiveContext.acc (an ACCConfig)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        assert self.acc is not None  # set by __post_init__
+        return {"v_min": self.acc.v_min, "ema": self.acc.ema, "start": self.acc.start}
 
 
 @dataclass(frozen=True)

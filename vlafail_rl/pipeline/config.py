@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from vlafail_rl.data.config import ACC_STARTS
+from vlafail_rl.detectors.acc_config import ACCConfig
 from vlafail_rl.training.config import PolicyArch
 
 __all__ = [
@@ -102,9 +103,9 @@ class ACCSettings:
     """Velocity floor (metres): a chunk's motion range below it counts as v_min. "demos"
     (the default) computes it from the task's training demonstrations (the median span of
     their moving overlap windows); a number fixes it."""
-    ema: float = 0.9
+    ema: float = ACCConfig.ema
     """Smoothing factor: the weight of the previous smoothed score (0: raw scores)."""
-    start: Literal["zero", "debiased"] = "zero"
+    start: Literal["zero", "debiased"] = ACCConfig.start  # type: ignore[assignment]
     """EMA start: zero (the paper's equation as written) or debiased (divided by 1 - ema^k)."""
     overlaps: tuple[int, ...] = (1, 2, 4)
     """Overlap sizes O of the ablation (the default O = H - R is always included)."""
@@ -131,6 +132,29 @@ class ACCSettings:
             )
         if any(isinstance(o, bool) or not isinstance(o, int) or o < 1 for o in self.overlaps):
             raise ValueError(f"acc.overlaps must be positive ints, got {self.overlaps!r}")
+
+    def needs_demos_rule(self) -> bool:
+        """Whether any setting (the main one or the ablation grid's) names the demo rule."""
+        return VMIN_RULE in (self.v_min, *self.ablation_v_min)
+
+    @staticmethod
+    def metres(v_min: float | str, demos_v_min: float | None) -> float:
+        """A ``v_min`` setting in metres: ``demos_v_min`` (what the demonstration rule gave)
+        for ``"demos"``, else the number itself."""
+        if v_min == VMIN_RULE:
+            if demos_v_min is None:
+                raise ValueError("acc.v_min = 'demos' needs the demonstration rule's value")
+            return float(demos_v_min)
+        return float(v_min)
+
+    def config(self, executed: int, demos_v_min: float | None) -> ACCConfig:
+        """The run's ACC settings at R = ``executed``, the ``"demos"`` rule resolved."""
+        return ACCConfig(
+            executed,
+            v_min=self.metres(self.v_min, demos_v_min),
+            ema=float(self.ema),
+            start=str(self.start),
+        )
 
 
 @dataclass

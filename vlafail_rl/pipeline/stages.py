@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -24,6 +24,9 @@ from vlafail_rl._io import read_json
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.pipeline.cache import StageCache, file_digest
 from vlafail_rl.pipeline.config import PipelineConfig
+
+if TYPE_CHECKING:
+    from vlafail_rl.detectors import ACCConfig
 
 __all__ = ["run_task"]
 
@@ -243,9 +246,7 @@ def _vmin_stage(
 ) -> dict[str, Any]:
     """ACC's ``v_min`` of every setting that names the demonstration rule: computed once per
     task from the training demonstrations only (cached, recorded with the rule's name)."""
-    from vlafail_rl.pipeline.config import VMIN_RULE
-
-    if VMIN_RULE not in (cfg.acc.v_min, *cfg.acc.ablation_v_min):
+    if not cfg.acc.needs_demos_rule():
         return {"rule": "fixed", "v_min": None}
     inputs = {"demos": demos["key"], "train": trained["key"], "rule": "median-moving-span"}
 
@@ -259,12 +260,6 @@ def _vmin_stage(
         return {"rule": "demos: median span of the moving overlap windows", "v_min": value}
 
     return cache.run("acc-vmin", inputs, make)
-
-
-def _resolve_vmin(value: float | str, vmin: dict[str, Any]) -> float:
-    from vlafail_rl.pipeline.config import VMIN_RULE
-
-    return float(vmin["v_min"]) if value == VMIN_RULE else float(value)
 
 
 def _collect_stage(
@@ -283,7 +278,7 @@ def _collect_stage(
 ) -> dict[str, Any]:
     from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
 
-    v_min = _resolve_vmin(cfg.acc.v_min, vmin)
+    v_min = cfg.acc.metres(cfg.acc.v_min, vmin["v_min"])
     inputs = {
         "task": task,
         "suite": suite,
@@ -299,6 +294,9 @@ def _collect_stage(
     }
 
     def make(d: Path) -> dict[str, Any]:
+        from vlafail_rl.policies import load_chunked_policy
+
+        r = load_chunked_policy(trained["checkpoint"])[0].executed if executed is None else executed
         collect_rollouts(
             CollectConfig(
                 ckpt=Path(trained["checkpoint"]),
@@ -310,9 +308,7 @@ def _collect_stage(
                 workers=cfg.collect.workers,
                 seed=base_seed,
                 thresholds=None if thresholds is None else Path(thresholds["path"]),
-                v_min=v_min,
-                acc_ema=cfg.acc.ema,
-                acc_start=cfg.acc.start,
+                acc=cfg.acc.config(r, vmin["v_min"]),
                 obs_mode=cfg.obs_mode,
                 image_size=cfg.image_size if cfg.obs_mode == "rgb" else None,
                 executed=executed,
@@ -406,7 +402,7 @@ def acc_grid(cfg: PipelineConfig, vmin: dict[str, Any]) -> list[dict[str, Any]]:
                     {
                         "name": f"accgrid:v={label};ema={a:g};start={start}",
                         "v_min_label": label,
-                        "v_min": _resolve_vmin(v, vmin),
+                        "v_min": cfg.acc.metres(v, vmin["v_min"]),
                         "ema": float(a),
                         "start": start,
                     }
@@ -415,25 +411,30 @@ def acc_grid(cfg: PipelineConfig, vmin: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _acc_variants(
-    cfg: PipelineConfig,
-    chunk_ee_pos: torch.Tensor,
-    executed: int,
-    v_min: float,
-    grid: list[dict[str, Any]],
+    cfg: PipelineConfig, chunk_ee_pos: torch.Tensor, acc: ACCConfig, grid: list[dict[str, Any]]
 ) -> dict:
-    from vlafail_rl.detectors import acc_scores
+    """ACC's ablations of one episode around the run's settings ``acc``: without velocity
+    normalisation (the EMA starting at zero), at each smaller overlap of ``acc.overlaps``,
+    and at every setting of the ``grid``."""
+    from dataclasses import replace
+
+    from vlafail_rl.detectors import ACCConfig
 
     pos = chunk_ee_pos.double()
     horizon = pos.shape[-2]
-    out = {
-        "acc_novnorm": acc_scores(pos, executed, ema=cfg.acc.ema, velocity_norm=False),
-    }
+    variants = {"acc_novnorm": ACCConfig(acc.executed, ema=acc.ema, velocity_norm=False)}
     for o in sorted(set(cfg.acc.overlaps)):
-        if o < horizon - executed:
-            out[f"acc_O{o}"] = acc_scores(pos, executed, o, v_min, cfg.acc.ema, start=cfg.acc.start)
+        if o < horizon - acc.executed:
+            variants[f"acc_O{o}"] = replace(acc, overlap=o)
     for g in grid:
-        out[g["name"]] = acc_scores(pos, executed, v_min=g["v_min"], ema=g["ema"], start=g["start"])
-    return out
+        variants[g["name"]] = replace(acc, v_min=g["v_min"], ema=g["ema"], start=g["start"])
+    return {name: _acc_of(pos, c) for name, c in variants.items()}
+
+
+def _acc_of(pos: torch.Tensor, c: ACCConfig) -> torch.Tensor:
+    from vlafail_rl.detectors import acc_scores
+
+    return acc_scores(pos, c.executed, c.overlap, c.v_min, c.ema, c.velocity_norm, c.start)
 
 
 def _scores_stage(
@@ -464,7 +465,7 @@ def _scores_stage(
         "samples": cfg.baselines.samples,
         "ace_alpha": cfg.baselines.ace_alpha,
         "overlaps": list(cfg.acc.overlaps),
-        "v_min": _resolve_vmin(cfg.acc.v_min, vmin),
+        "v_min": cfg.acc.metres(cfg.acc.v_min, vmin["v_min"]),
         "ema": cfg.acc.ema,
         "start": cfg.acc.start,
         "grid": acc_grid(cfg, vmin) if cfg.ablations and seed == 0 else [],
@@ -496,6 +497,7 @@ def _scores_stage(
         per_episode: list[dict[str, torch.Tensor]] = []
         meta: list[dict[str, Any]] = []
         r = policy.executed
+        acc = cfg.acc.config(r, vmin["v_min"])
         live = detector_names("live")
         for k, (split, e) in enumerate(progress_bar(splits, desc=f"scores seed {seed}", unit="ep")):
             batch = episode_batch(policy, e)
@@ -507,9 +509,7 @@ def _scores_stage(
             if global_stats is not None:
                 with torch.no_grad():
                     s["llmd_global"] = global_stats.score(policy.llmd_features(batch))
-                s.update(
-                    _acc_variants(cfg, e.steps["chunk_ee_pos"], r, inputs["v_min"], inputs["grid"])
-                )
+                s.update(_acc_variants(cfg, e.steps["chunk_ee_pos"], acc, inputs["grid"]))
             if cfg.baselines.detectors:
                 rs = replay_scores(
                     policy,

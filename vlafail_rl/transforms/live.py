@@ -7,8 +7,6 @@ import path, so that it imports no TorchRL code; collection calls
 
 from __future__ import annotations
 
-from typing import Any
-
 from vlafail_rl.detectors import LiveContext
 from vlafail_rl.transforms.scores import ACCScore, LLMDScore
 
@@ -21,11 +19,14 @@ def llmd_transform(ctx: LiveContext) -> LLMDScore:
 
 
 def acc_transform(ctx: LiveContext) -> ACCScore:
-    """ACC's transform with the collection's ACC settings (``v_min``, ``ema``, ``start``)."""
-    s: dict[str, Any] = ctx.acc_settings
+    """ACC's transform with the collection's ACC settings (``ctx.acc``, an ``ACCConfig``)."""
+    cfg = ctx.acc
+    assert cfg is not None  # LiveContext fills it in
     return ACCScore(
-        executed=ctx.executed,
-        v_min=s.get("v_min", 1e-3),
-        ema=s.get("ema", 0.9),
-        start=s.get("start", "zero"),
+        executed=cfg.executed,
+        overlap=cfg.overlap,
+        v_min=cfg.v_min,
+        ema=cfg.ema,
+        velocity_norm=cfg.velocity_norm,
+        start=cfg.start,
     )
