@@ -150,3 +150,26 @@ def test_live_context_still_reads_acc_settings_as_a_dict_with_a_deprecation_warn
         assert ctx.acc_settings == {"v_min": 0.02, "ema": 0.8, "start": "zero"}
     with pytest.raises(ValueError, match="executed=8"):
         LiveContext(8, 16, acc=ACCConfig(4))
+
+
+def test_ace_calibration_hook_gives_ace_cell_size_of_the_successful_episodes():
+    """Replay and the pipeline ask the registry, not ACE by name, for a replay detector's
+    calibration; ACE's is its grid cell size, the same as ace_cell_size directly."""
+    from types import SimpleNamespace
+
+    import torch
+
+    from vlafail_rl.detectors import ace_cell_size, calibrate_replay, get_detector
+
+    g = torch.Generator().manual_seed(0)
+    eps = [
+        SimpleNamespace(success=ok, steps={"chunk": torch.randn(t, 16, 4, generator=g) * (1 + t)})
+        for t, ok in ((3, True), (5, False), (4, True))
+    ]
+    got = calibrate_replay(("stac", "ace", "diff"), eps, {"ace_alpha": 0.3})
+    assert set(got) == {"ace"} and get_detector("ace").fit_from_calibration is not None
+    chunks = torch.cat([e.steps["chunk"].reshape(-1, 4) for e in eps if e.success])
+    assert torch.equal(got["ace"], ace_cell_size(chunks, 0.3))
+    assert calibrate_replay(("stac", "diff"), eps, {"ace_alpha": 0.3}) == {}
+    with pytest.raises(ValueError, match="successful calibration episodes; none found"):
+        calibrate_replay(("ace",), eps[1:2], {"ace_alpha": 0.3})

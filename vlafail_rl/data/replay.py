@@ -16,8 +16,10 @@ Scores are written back into each episode file (atomic rewrite; the other tensor
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 from safetensors.torch import save_file
@@ -26,7 +28,6 @@ from tensordict import TensorDict
 from vlafail_rl._io import OutputLock, atomic_write
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.rollouts import Episode, load_rollouts
-from vlafail_rl.detectors import ace_cell_size
 from vlafail_rl.policies import (
     ChunkedFlowPolicy,
     ChunkedPolicy,
@@ -62,9 +63,12 @@ class ReplayContext:
     Attributes:
         policy: the policy that collected the episode.
         batch: its inputs at every stored step ``[T, ...]``; chunks: the executed chunks
-            ``[T, H, D]``; samples: policy samples per step; cell_size: ACE's grid cell size;
+            ``[T, H, D]``; samples: policy samples per step; cell_size: ACE's grid cell size
+            given directly (else ``calibration["ace"]``);
         generator: one generator per episode, consumed in registry order (shared samples
             first), so replayed scores do not depend on which other detectors run.
+        calibration: what each calibrated replay detector's ``fit_from_calibration`` hook
+            returned, by name (:func:`vlafail_rl.detectors.calibrate_replay`).
     """
 
     policy: ChunkedPolicy
@@ -73,6 +77,7 @@ class ReplayContext:
     samples: int
     cell_size: torch.Tensor | None
     generator: torch.Generator
+    calibration: Mapping[str, Any] = field(default_factory=dict)
     _sampled: torch.Tensor | None = None
 
     def sampled(self) -> torch.Tensor:
@@ -89,8 +94,10 @@ def replay_scores(
     samples: int,
     cell_size: torch.Tensor | None,
     seed: int,
+    calibration: Mapping[str, Any] | None = None,
 ) -> dict[str, torch.Tensor]:
-    """Replay-detector scores ``[T, 1]`` of one episode, from its stored inputs and chunks.
+    """Replay-detector scores ``[T, 1]`` of one episode, from its stored inputs and chunks
+    (``calibration``: the calibrated detectors' :func:`~vlafail_rl.detectors.calibrate_replay`).
 
     Raises:
         ValueError: for a detector that is not a registered replay detector, or one whose
@@ -114,6 +121,7 @@ def replay_scores(
         samples,
         cell_size,
         torch.Generator().manual_seed(seed),
+        dict(calibration or {}),
     )
     if any(d.uses_samples for d in chosen):
         ctx.sampled()  # the shared samples are drawn first, whatever runs after them
@@ -141,7 +149,7 @@ def score_rollouts(
         ValueError: for an unknown detector, a checkpoint other than the one that collected
             the rollouts, or calibration rollouts without a successful episode.
     """
-    from vlafail_rl.detectors import detector_names
+    from vlafail_rl.detectors import calibrate_replay, detector_names, get_detector
 
     if samples < 2:
         raise ValueError(f"samples must be >= 2 (the baselines compare samples), got {samples}")
@@ -158,18 +166,14 @@ def score_rollouts(
                 f"episode {e.index} of {rollouts} was collected by checkpoint "
                 f"{e.meta.get('fingerprint')!r}, not {meta['fingerprint']!r}"
             )
-    cell = cell_size
-    if "ace" in detectors and cell is None:
-        calib = [e for e in load_rollouts(calibration or rollouts) if e.success]
-        if not calib:
-            raise ValueError("ACE's cell size needs successful calibration episodes; none found")
-        cell = ace_cell_size(
-            torch.cat([e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in calib]),
-            ace_alpha,
-        )
+    fitted: dict[str, Any] = {}
+    uncalibrated = [d for d in detectors if not (d == "ace" and cell_size is not None)]
+    if any(get_detector(d).fit_from_calibration for d in uncalibrated):
+        calib = load_rollouts(calibration or rollouts)
+        fitted = calibrate_replay(uncalibrated, calib, {"ace_alpha": ace_alpha})
     with OutputLock(rollouts, "vlafail score"):
         for e in progress_bar(episodes, desc="replay baselines", unit="ep", enabled=progress):
-            scores = replay_scores(policy, e, detectors, samples, cell, seed + e.index)
+            scores = replay_scores(policy, e, detectors, samples, cell_size, seed + e.index, fitted)
             tensors = {**e.steps, **scores}
             meta = {**e.meta, "baseline_samples": str(samples)}
             # back into the very file it was read from (its index is its file name)

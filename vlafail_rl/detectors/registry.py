@@ -16,6 +16,9 @@ Kinds:
   score is stored in each episode file under ``name``.
 - ``"replay"``: computed offline on stored episodes by re-querying the policy
   (:func:`vlafail_rl.data.replay.replay_scores`); ``replay(ctx)`` returns ``[T]`` scores.
+  One that is calibrated on the successful calibration episodes first (ACE's grid cell size)
+  has a ``fit_from_calibration(episodes, options)`` hook; :func:`calibrate_replay` calls it
+  and ``replay(ctx)`` reads the result as ``ctx.calibration[name]``.
 - ``"fused"``: FAIL, the OR (online) / rank fusion (offline) of the ``fail_member`` detectors.
 - ``"control"``: a reference score that is not a detector, computed from an episode's length
   alone (``control(length, horizon_queries) -> [length]``); reported beside the detectors,
@@ -30,7 +33,7 @@ the live entries to its worker processes, so with ``workers > 1`` a live detecto
 from __future__ import annotations
 
 import warnings
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -39,6 +42,7 @@ from vlafail_rl.detectors.acc_config import ACCConfig
 __all__ = [
     "Detector",
     "LiveContext",
+    "calibrate_replay",
     "detector_names",
     "detectors",
     "fail_members",
@@ -118,6 +122,11 @@ class Detector:
             :mod:`vlafail_rl.transforms.live`).
         replay: for replay detectors, ``ReplayContext -> [T] scores`` (see
             :mod:`vlafail_rl.data.replay`).
+        fit_from_calibration: for replay detectors calibrated before replay,
+            ``(episodes, options) -> calibration``: from the successful calibration episodes
+            (each with ``steps["chunk"]``, the executed chunks ``[T, H, D]``) and the replay
+            options (e.g. ``{"ace_alpha": 0.1}``), what ``replay`` reads as
+            ``ctx.calibration[name]``.
         control: for controls, ``(length, horizon_queries) -> [length] scores``.
         uses_samples: a replay detector that reads the shared sampled chunks (ACE, STAC).
         needs: optional policy capabilities it needs (e.g. ``("flow_loss",)``).
@@ -134,6 +143,7 @@ class Detector:
     live_key: str | None = None
     make_live: Callable[[LiveContext], Any] | str | None = None
     replay: Callable[[Any], Any] | None = None
+    fit_from_calibration: Callable[[list[Any], Mapping[str, Any]], Any] | None = None
     control: Callable[[int, int], Any] | None = None
     uses_samples: bool = False
     needs: tuple[str, ...] = ()
@@ -228,6 +238,22 @@ def detector_names(kind: Kind | Iterable[Kind] | None = None) -> list[str]:
     return [d.name for d in detectors(kind)]
 
 
+def calibrate_replay(
+    names: Iterable[str], episodes: Iterable[Any], options: Mapping[str, Any]
+) -> dict[str, Any]:
+    """The calibration of each named replay detector that has a ``fit_from_calibration``
+    hook, from the successful ones of ``episodes`` (name -> what its replay reads).
+
+    Raises:
+        ValueError: from a hook, e.g. when no episode succeeded.
+    """
+    chosen = [d for d in detectors("replay") if d.name in set(names) and d.fit_from_calibration]
+    if not chosen:
+        return {}
+    good = [e for e in episodes if e.success]
+    return {d.name: d.fit_from_calibration(good, options) for d in chosen}  # type: ignore[misc]
+
+
 def fail_members() -> tuple[str, ...]:
     """The detectors FAIL combines, in table order (``("acc", "llmd")`` by default)."""
     return tuple(d.name for d in detectors() if d.fail_member)
@@ -258,9 +284,23 @@ def title(name: str) -> str:
 def _ace_replay(ctx: Any) -> Any:
     from vlafail_rl.detectors.baselines import ace_scores
 
-    if ctx.cell_size is None:
+    cell = ctx.calibration.get("ace", ctx.cell_size)
+    if cell is None:
         raise ValueError("ACE needs a cell size (from successful calibration episodes)")
-    return ace_scores(ctx.sampled(), ctx.cell_size)
+    return ace_scores(ctx.sampled(), cell)
+
+
+def _ace_calibration(episodes: list[Any], options: Mapping[str, Any]) -> Any:
+    """ACE's grid cell size: ``ace_alpha`` times the range of the executed chunks of the
+    successful calibration episodes (FIPER's recipe)."""
+    import torch
+
+    from vlafail_rl.detectors.baselines import ace_cell_size
+
+    if not episodes:
+        raise ValueError("ACE's cell size needs successful calibration episodes; none found")
+    chunks = [e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1]) for e in episodes]
+    return ace_cell_size(torch.cat(chunks), options["ace_alpha"])
 
 
 def _stac_replay(ctx: Any) -> Any:
@@ -297,6 +337,7 @@ def _diff_replay(ctx: Any) -> Any:
 
 _BUILTIN = (
     Detector("ace", "ACE", "replay", 10, "#8c8c8c", replay=_ace_replay, uses_samples=True,
+             fit_from_calibration=_ace_calibration,
              description="action-chunk entropy of sampled chunks (FIPER)"),
     Detector("diff", "Diff", "replay", 20, "#b07aa1", replay=_diff_replay, needs=("flow_loss",),
              description="flow-matching loss against the executed chunk (Diff-DAgger)"),

@@ -451,7 +451,7 @@ def _scores_stage(
     from vlafail_rl.data.replay import episode_batch, replay_scores
     from vlafail_rl.data.rollouts import load_rollouts
     from vlafail_rl.data.scores import save_scores
-    from vlafail_rl.detectors import LLMDStatistics, ace_cell_size, detector_names
+    from vlafail_rl.detectors import LLMDStatistics, calibrate_replay, detector_names
     from vlafail_rl.policies import load_chunked_policy, noise_from_seed
 
     inputs = {
@@ -484,16 +484,10 @@ def _scores_stage(
         splits = [("calibration", e) for e in calib_eps]
         for t in tests:
             splits += [("test", e) for e in load_rollouts(t["path"])]
-        cell = None
-        if "ace" in cfg.baselines.detectors:
-            chunks = torch.cat(
-                [
-                    e.steps["chunk"].reshape(-1, e.steps["chunk"].shape[-1])
-                    for e in calib_eps
-                    if e.success
-                ]
-            )
-            cell = ace_cell_size(chunks, cfg.baselines.ace_alpha)
+        # the calibrated replay detectors' fits (ACE's cell size) on the successful ones
+        fitted = calibrate_replay(
+            cfg.baselines.detectors, calib_eps, {"ace_alpha": cfg.baselines.ace_alpha}
+        )
         per_episode: list[dict[str, torch.Tensor]] = []
         meta: list[dict[str, Any]] = []
         r = policy.executed
@@ -516,8 +510,9 @@ def _scores_stage(
                     e,
                     tuple(cfg.baselines.detectors),
                     cfg.baselines.samples,
-                    cell,
+                    None,
                     1_000_003 * seed + k,
+                    fitted,
                 )
                 s.update({name: v.reshape(-1) for name, v in rs.items()})
             per_episode.append(s)
