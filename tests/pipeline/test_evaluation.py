@@ -172,11 +172,11 @@ def test_calibration_set_too_small_for_alpha_fails_the_thresholds_stage(tmp_path
     assert not (tmp_path / "PickCube" / "thresholds" / "thresholds.json").exists()
     # at alpha 0.1 (9 needed) the same 15 episodes give finite thresholds
     out = _thresholds_stage(replace(cfg, calibration=CalibrationSettings(0.1, (20,))), calib, cache)
-    ts = ThresholdSet.load(out["path"])
+    ts = ThresholdSet.load(out.path)
     good = [e for e in eps if e.success]
     for d in ("llmd", "acc"):
         assert ts[d] == _brute_threshold([e.steps[d].numpy() for e in good], 0.1)
-    assert out["num_calibration"] == 15
+    assert out.num_calibration == 15
     assert ts.bound_to == {"checkpoint": "ckpt-fp", "llmd_stats": "stats-fp", "acc": {"ema": 0.9}}
 
 

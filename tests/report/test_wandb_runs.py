@@ -106,7 +106,7 @@ def _fake_run_task(cfg: PipelineConfig, task: str) -> dict:
         return make
 
     demos = cache.run("demos", {"task": task}, lambda d: {"path": str(d)})
-    trained = _train_stage(cfg, task, demos, cache)
+    trained = _train_stage(cfg, task, demos, cache).as_record()
     llmd = {
         f"seed{s}": cache.run(f"llmd-seed{s}", {"s": s}, write("llmd_stats.safetensors", b"s"))
         for s in range(cfg.seeds)

@@ -1,0 +1,134 @@
+"""Stages ``rollouts-calibration`` and ``rollouts-test-<suite>`` (``-R<r>`` for another R):
+:func:`_collect_stage`, run for a task's suites by :class:`_Rollouts`."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from vlafail_rl.pipeline.cache import StageCache
+from vlafail_rl.pipeline.config import PipelineConfig
+from vlafail_rl.pipeline.stages.results import AccVmin, Collection, LLMDFits, Thresholds, Trained
+from vlafail_rl.pipeline.stages.seeds import PipelineSeeds
+
+__all__ = ["_Rollouts", "_collect_stage", "_suites"]
+
+
+def _suites(cfg: PipelineConfig, task: str) -> list[str]:
+    from vlafail_rl.envs import list_suites
+
+    return list(cfg.collect.suites) if cfg.collect.suites else list_suites(task, cfg.obs_mode)
+
+
+@dataclass(frozen=True)
+class _Collect:
+    """One collection stage's own settings: its name, suite, size and base seed."""
+
+    name: str
+    suite: str
+    episodes: int
+    base_seed: int
+    thresholds: Thresholds | None = None
+    executed: int | None = None
+
+
+def _collect_stage(
+    cfg: PipelineConfig,
+    task: str,
+    what: _Collect,
+    trained: Trained,
+    llmd: LLMDFits,
+    vmin: AccVmin,
+    cache: StageCache,
+) -> Collection:
+    """Cached: ``what.episodes`` scored rollouts of ``what.suite``, with ACC's settings of
+    the run (its ``"demos"`` v_min resolved) at R = ``what.executed`` (None: the policy's)."""
+    from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
+
+    inputs = {
+        "task": task,
+        "suite": what.suite,
+        "episodes": what.episodes,
+        "base_seed": what.base_seed,
+        "train": trained.key,
+        "stats": llmd.seed(0).key,
+        "thresholds": None if what.thresholds is None else what.thresholds.key,
+        "v_min": cfg.acc.metres(cfg.acc.v_min, vmin.v_min),
+        "ema": cfg.acc.ema,
+        "start": cfg.acc.start,
+        **({} if what.executed is None else {"executed": what.executed}),
+    }
+
+    def make(d: Path) -> dict[str, Any]:
+        from vlafail_rl.policies import load_chunked_policy
+
+        r = what.executed
+        if r is None:  # the policy's own R: ACC's settings are resolved at it
+            r = load_chunked_policy(trained.checkpoint)[0].executed
+        collect_rollouts(
+            CollectConfig(
+                ckpt=Path(trained.checkpoint),
+                stats=Path(llmd.seed(0).path),
+                task=task,
+                suite=what.suite,
+                episodes=what.episodes,
+                out=d,
+                workers=cfg.collect.workers,
+                seed=what.base_seed,
+                thresholds=None if what.thresholds is None else Path(what.thresholds.path),
+                acc=cfg.acc.config(r, vmin.v_min),
+                obs_mode=cfg.obs_mode,
+                image_size=cfg.image_size if cfg.obs_mode == "rgb" else None,
+                executed=what.executed,
+            )
+        )
+        return {"path": str(d), "suite": what.suite}
+
+    return Collection.from_record(cache.run(what.name, inputs, make))
+
+
+@dataclass
+class _Rollouts:
+    """A task's collection stages: the ID calibration rollouts and the test rollouts of every
+    suite (their seeds fixed by the run's seed), at the policy's R or another one (stage names
+    suffixed ``-R<r>``)."""
+
+    cfg: PipelineConfig
+    task: str
+    trained: Trained
+    llmd: LLMDFits
+    vmin: AccVmin
+    cache: StageCache
+
+    def _stage(self, what: _Collect) -> Collection:
+        if what.executed is not None:
+            what = replace(what, name=f"{what.name}-R{what.executed}")
+        return _collect_stage(
+            self.cfg, self.task, what, self.trained, self.llmd, self.vmin, self.cache
+        )
+
+    def calibration(self, executed: int | None = None) -> Collection:
+        c = self.cfg
+        seed = PipelineSeeds(c.seed).calibration()
+        episodes = c.collect.calibration_rollouts
+        return self._stage(_Collect("rollouts-calibration", "id", episodes, seed, None, executed))
+
+    def tests(
+        self, thresholds: Thresholds | None = None, executed: int | None = None
+    ) -> list[Collection]:
+        c = self.cfg
+        seeds = PipelineSeeds(c.seed)
+        return [
+            self._stage(
+                _Collect(
+                    f"rollouts-test-{suite}",
+                    suite,
+                    c.collect.test_episodes,
+                    seeds.suite(suite),
+                    thresholds,
+                    executed,
+                )
+            )
+            for suite in _suites(c, self.task)
+        ]
