@@ -36,3 +36,11 @@ def test_uses_draw_apart_and_stay_in_range():
     assert not env & set(seeds)  # the env's own sequence and a collection's do not overlap
     assert _seeds.suite_seed(0, "id") != _seeds.suite_seed(0, "heavy")
     assert _seeds.suite_seed(1, "id") - _seeds.suite_seed(0, "id") == 1000
+
+
+def test_the_pipelines_seeds():
+    seeds = _seeds.PipelineSeeds(2)
+    assert seeds.calibration() == 2001
+    assert seeds.suite("heavy") == _seeds.suite_seed(2, "heavy")
+    assert seeds.replay(1, 3) == 1_000_006 and seeds.replay(0, 3) == 3
+    assert seeds.noise(None, 1) is None and seeds.noise(5, 0) == 5 and seeds.noise(5, 2) == 7

@@ -14,17 +14,20 @@ except :func:`suite_seed`, which keeps its readable ``1000 * base + 100 + ...`` 
 | :func:`baseline_episode_seed` | a baseline transform's seed, the episode's ManiSkill seed | ACE / STAC sampling, live and replayed |
 | :func:`unseeded_episode_seed` | an env index, its episode count | baselines on an env that writes no seed |
 | :func:`perturbation_seed` | the episode's ManiSkill seed | a suite's observation / action noise |
+| :class:`PipelineSeeds` | the pipeline's base seed | its calibration / test collections, replay sampling, LLMD's a0* |
 """  # noqa: E501
 
 from __future__ import annotations
 
 import hashlib
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = [
     "PERTURBATION_SALT",
+    "PipelineSeeds",
     "baseline_episode_seed",
     "collection_episode_seed",
     "env_episode_seed",
@@ -84,3 +87,35 @@ def unseeded_episode_seed(env: int, count: int) -> int:
 def perturbation_seed(episode_seed: int, salt: int = PERTURBATION_SALT) -> int:
     """The seed of a suite's observation / action noise in one episode."""
     return int(episode_seed) ^ int(salt)
+
+
+@dataclass(frozen=True)
+class PipelineSeeds:
+    """The seeds the pipeline derives from its base seed (``PipelineConfig.seed``).
+
+    - the calibration rollouts: ``1000 * base + 1``;
+    - the test rollouts of a suite: :func:`suite_seed`;
+    - replay sampling of episode ``k`` (in scoring order) under seed ``s``:
+      ``1000003 * s + k``;
+    - LLMD's ``a0*`` under seed ``s``: the policy's ``noise_seed + s`` (seed 0: its own).
+    """
+
+    base: int
+
+    def calibration(self) -> int:
+        """The base rollout seed of the ID calibration rollouts."""
+        return 1000 * self.base + 1
+
+    def suite(self, suite: str) -> int:
+        """The base rollout seed of a test suite (:func:`suite_seed`)."""
+        return suite_seed(self.base, suite)
+
+    @staticmethod
+    def replay(seed: int, episode: int) -> int:
+        """Baseline sampling of the ``episode``-th scored episode under pipeline seed ``seed``."""
+        return 1_000_003 * seed + episode
+
+    @staticmethod
+    def noise(policy_noise_seed: int | None, offset: int) -> int | None:
+        """LLMD's prior-noise seed under seed ``offset`` (None: the policy has none)."""
+        return None if policy_noise_seed is None else policy_noise_seed + offset

@@ -3,7 +3,7 @@
 W&B (unless ``wandb_mode="disabled"``): the ``pipeline-<label>`` run is created when the
 pipeline starts and logs each stage as it finishes or is skipped, and each task's results when
 its ``evaluate`` stage is done; ``vlafail report`` logs a ``report-<label>`` run; both share the
-group and tags of the training runs (see :mod:`vlafail_rl.report.dashboard`).
+group and tags of the training runs (see :mod:`vlafail_rl.report.wandb_runs`).
 
 One writer per run folder: :func:`run_pipeline` and :func:`report_from_cache` hold an
 :class:`~vlafail_rl._io.OutputLock` on it for their whole duration, so a second
@@ -83,7 +83,7 @@ def _run_pipeline(cfg: PipelineConfig) -> dict[str, Any]:
         atomic_write_text(config_path, config_text)
     wb = None
     if cfg.wandb_mode != "disabled":
-        from vlafail_rl.report.dashboard import WandbRun
+        from vlafail_rl.report.wandb_runs import WandbRun
 
         config = {**cfg.to_dict(), "preset": preset_of(cfg.run_dir)}
         wb = WandbRun(cfg.run_dir, config, cfg.tasks, "pipeline", cfg.wandb_mode)
@@ -283,7 +283,7 @@ def _report_from_cache(
     mode = wandb_mode or config.get("wandb_mode") or "offline"
     sync = None
     if mode != "disabled":
-        from vlafail_rl.report.dashboard import log_report_run
+        from vlafail_rl.report.wandb_runs import log_report_run
 
         try:
             labelled = {**config, "preset": config.get("preset") or preset_of(run_dir)}

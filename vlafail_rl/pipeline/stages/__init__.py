@@ -21,7 +21,7 @@ stage                                     function
 
 Each stage returns a typed result (:mod:`.results`: ``Demos``, ``Trained``, ``LLMDFits``,
 ``AccVmin``, ``Collection``, ``Thresholds``, ``Scores``) wrapping the record its stage cached;
-every seed the stages derive comes from :class:`.seeds.PipelineSeeds`.
+every seed the stages derive comes from :class:`vlafail_rl._seeds.PipelineSeeds`.
 
 Seed ``s`` of the seed-dependent stages uses ``a0*`` drawn from ``noise_seed + s`` (seed 0 is
 the checkpoint's own ``a0*``, the one the policy sampled from during collection, so its LLMD
@@ -31,6 +31,7 @@ identical across seeds.
 
 from __future__ import annotations
 
+from vlafail_rl._seeds import PipelineSeeds
 from vlafail_rl.pipeline.stages.acc import _acc_variants, _vmin_stage, acc_grid
 from vlafail_rl.pipeline.stages.collect import _collect_stage, _Rollouts
 from vlafail_rl.pipeline.stages.demos import _demos_stage
@@ -46,7 +47,6 @@ from vlafail_rl.pipeline.stages.results import (
     Trained,
 )
 from vlafail_rl.pipeline.stages.scores import _scores_stage
-from vlafail_rl.pipeline.stages.seeds import PipelineSeeds
 from vlafail_rl.pipeline.stages.task import _executed_ablation, run_task
 from vlafail_rl.pipeline.stages.thresholds import _thresholds_stage
 from vlafail_rl.pipeline.stages.train import _train_stage

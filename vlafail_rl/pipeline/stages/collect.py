@@ -7,10 +7,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from vlafail_rl._seeds import PipelineSeeds
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.results import AccVmin, Collection, LLMDFits, Thresholds, Trained
-from vlafail_rl.pipeline.stages.seeds import PipelineSeeds
 
 __all__ = ["_Rollouts", "_collect_stage", "_suites"]
 

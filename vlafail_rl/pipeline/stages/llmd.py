@@ -7,10 +7,10 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from vlafail_rl._seeds import PipelineSeeds
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.results import Demos, LLMDFit, LLMDFits, Trained
-from vlafail_rl.pipeline.stages.seeds import PipelineSeeds
 
 __all__ = ["_llmd_stage"]
 

@@ -11,11 +11,11 @@ from typing import Any
 import torch
 
 from vlafail_rl._progress import progress as progress_bar
+from vlafail_rl._seeds import PipelineSeeds
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.acc import _acc_variants, acc_grid
 from vlafail_rl.pipeline.stages.results import AccVmin, Collection, LLMDFits, Scores, Trained
-from vlafail_rl.pipeline.stages.seeds import PipelineSeeds
 
 __all__ = ["_scored_calibration_episodes", "_scores_stage"]
 

@@ -60,7 +60,7 @@ def _train_stage(
 
 def _train(cfg: PipelineConfig, task: str, data: Path, out: Path) -> dict[str, Any]:
     from vlafail_rl.pipeline.config import preset_of
-    from vlafail_rl.report.dashboard import run_labels
+    from vlafail_rl.report.wandb_runs import run_labels
     from vlafail_rl.training import TrainConfig, train
 
     # the W&B group of every run of run_dir
