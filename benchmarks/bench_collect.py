@@ -35,7 +35,7 @@ from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
 from vlafail_rl.detectors import LLMDStatistics, ace_cell_size
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
+    FlowPolicy,
     FlowPolicyActor,
     FlowPolicyConfig,
     Normalizer,
@@ -79,9 +79,7 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=42, action_dim=4)
-    policy = ChunkedFlowPolicy(
-        cfg, Normalizer.fit(torch.randn(256, 42), torch.randn(256, 4) * 0.3)
-    ).eval()
+    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(256, 42), torch.randn(256, 4) * 0.3)).eval()
     stats = LLMDStatistics.fit([policy.last_layer_features(torch.randn(2048, 42))])
     ts = calibrate({"llmd": [[1e9]], "acc": [[1e9]]}, alpha=0.5)
     cell = ace_cell_size(torch.randn(1024, 4) * 0.3, 0.1)

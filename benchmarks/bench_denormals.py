@@ -44,7 +44,7 @@ import torch
 
 from benchmarks._timing import interleaved
 from vlafail_rl.data.demos import load_dataset
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 
 DATA = "runs/pipeline/rgb-quick/PickCube/demos/dataset"
 WARMUP, BLOCK, BLOCKS, BATCH = 300, 10, 4, 128
@@ -59,9 +59,7 @@ def main(data_dir: str) -> None:
         obs_dim=doc["obs_dim"], action_dim=doc["action_dim"], image_size=size, object_head=True
     )
     obs = data["obs"].reshape(-1, doc["obs_dim"])
-    policy = ChunkedFlowPolicy(
-        config, Normalizer.fit(obs, data["action"].reshape(-1, doc["action_dim"]))
-    )
+    policy = FlowPolicy(config, Normalizer.fit(obs, data["action"].reshape(-1, doc["action_dim"])))
     pix = data["pixels"].reshape(-1, size, size, 3).clone()
     pos = data["object_pos"].reshape(-1, 3).clone()
     params = [*policy.image_encoder.parameters(), *policy.object_head.parameters()]

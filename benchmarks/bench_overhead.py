@@ -33,14 +33,14 @@ from vlafail_rl.detectors import (
     mmd_rbf_median,
     or_alarm,
 )
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 
 
 def measure(batch: int, samples: int = 32, rounds: int = 15) -> dict[str, float]:
     """Best per-query seconds of every method at ``batch`` envs."""
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=42, action_dim=4)
-    policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(256, 42), torch.rand(256, 4)))
+    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(256, 42), torch.rand(256, 4)))
     policy.eval()
     h, d, r = cfg.chunk_length, cfg.action_dim, cfg.executed
     stats = LLMDStatistics.fit([policy.last_layer_features(torch.randn(2048, 42))])

@@ -15,14 +15,14 @@ from __future__ import annotations
 import torch
 
 from benchmarks._timing import interleaved
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 
 
 def main(batch: int = 1, samples: int = 32) -> None:
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=42, action_dim=4)
     norm = Normalizer.fit(torch.randn(256, 42), torch.rand(256, 4))
-    policy = ChunkedFlowPolicy(cfg, norm).eval()
+    policy = FlowPolicy(cfg, norm).eval()
     obs = torch.randn(batch, 42)
     t = torch.rand(batch, samples)
     eps = torch.randn(batch, samples, cfg.chunk_length, cfg.action_dim)

@@ -92,7 +92,7 @@ from benchmarks._timing import best_time, interleaved
 from vlafail_rl.data.replay import replay_scores
 from vlafail_rl.data.rollouts import Episode
 from vlafail_rl.detectors import ace_cell_size, ace_scores, stac_scores
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 from vlafail_rl.policies.flow import REPLAY_BLOCK
 
 OBS_DIM, ACTION_DIM = 42, 4  # PickCube's state and pd_ee_delta_pos actions
@@ -101,15 +101,15 @@ SAMPLES = 32
 DETECTORS = ("ace", "stac", "diff")
 
 
-def build_policy() -> ChunkedFlowPolicy:
+def build_policy() -> FlowPolicy:
     """The default architecture with random weights (seed 0), in eval mode."""
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM)
     norm = Normalizer.fit(torch.randn(256, OBS_DIM), torch.rand(256, ACTION_DIM))
-    return ChunkedFlowPolicy(cfg, norm).eval()
+    return FlowPolicy(cfg, norm).eval()
 
 
-def make_episode(policy: ChunkedFlowPolicy, queries: int) -> Episode:
+def make_episode(policy: FlowPolicy, queries: int) -> Episode:
     """An episode of ``queries`` stored steps: random observations, the policy's own chunks."""
     gen = torch.Generator().manual_seed(1)
     obs = torch.randn(queries, OBS_DIM, generator=gen)
@@ -118,7 +118,7 @@ def make_episode(policy: ChunkedFlowPolicy, queries: int) -> Episode:
 
 
 # ------------------------------------------------------------------------------- (a) FLOPs
-def counted_flops(policy: ChunkedFlowPolicy, samples: int) -> dict[str, int]:
+def counted_flops(policy: FlowPolicy, samples: int) -> dict[str, int]:
     """FLOPs of one query's sampling (``samples`` x K steps) and Diff (``samples`` losses)."""
     from torch.nn.attention import SDPBackend, sdpa_kernel
 
@@ -185,7 +185,7 @@ def matmul_throughput(block_rows: int, width: int, rounds: int) -> dict[str, flo
 
 # ------------------------------------------------------------------------------- (c) time
 def replay_with_block(
-    policy: ChunkedFlowPolicy, episode: Episode, cell: torch.Tensor, block: int | None, seed: int
+    policy: FlowPolicy, episode: Episode, cell: torch.Tensor, block: int | None, seed: int
 ) -> dict[str, torch.Tensor]:
     """What ``replay_scores`` computes (same generator order), with an explicit block size
     (None: the whole episode in one forward pass, the replay before this benchmark)."""
@@ -249,7 +249,7 @@ def time_breakdown(fn: Callable[[], object]) -> dict[str, float]:
 
 
 def alternatives(
-    policy: ChunkedFlowPolicy, episode: Episode, cell: torch.Tensor, rounds: int
+    policy: FlowPolicy, episode: Episode, cell: torch.Tensor, rounds: int
 ) -> dict[str, tuple[float, dict[str, float]]]:
     """Seconds per replay and the largest deviation of each score (relative to its largest
     value) of two changes that do *not* keep the values: the transformer's unfused path with

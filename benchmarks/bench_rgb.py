@@ -19,7 +19,7 @@ interleaved call by call; best of repeats), PickCube, CPU Vulkan renderer:
    end-effector positions are checked to be identical.
 4. ``resize_pixels`` 128 -> 64 of one image.
 5. one query of ``PolicyActor(noise="fixed")`` (chunk and LLMD features, K = 10 Euler
-   steps) of a default ``ChunkedFlowPolicy`` (width 128, depth 3) with a 64 x 64 image
+   steps) of a default ``FlowPolicy`` (width 128, depth 3) with a 64 x 64 image
    encoder against the same policy on state observations (``image_size=0``). The weights
    are random: the query's time does not depend on their values.
 6. the detectors per query: ``LLMDStatistics.score`` (fitted on random features) and one
@@ -74,7 +74,7 @@ from tensordict import TensorDict
 from benchmarks._timing import interleaved
 from vlafail_rl.detectors import ACCConfig, ACCState, LLMDStatistics, acc_step
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, PolicyActor
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, PolicyActor
 from vlafail_rl.policies.module import resize_pixels
 
 TASK = "PickCube"
@@ -150,7 +150,7 @@ def time_small_parts(obs_rgb: int, obs_state: int, pix128: torch.Tensor) -> dict
     def actor(obs_dim: int, image_size: int) -> PolicyActor:
         cfg = FlowPolicyConfig(obs_dim=obs_dim, action_dim=4, image_size=image_size)
         norm = Normalizer.fit(torch.randn(256, obs_dim), torch.rand(256, 4))
-        return PolicyActor(ChunkedFlowPolicy(cfg, norm).eval(), noise="fixed")
+        return PolicyActor(FlowPolicy(cfg, norm).eval(), noise="fixed")
 
     rgb_actor, state_actor = actor(obs_rgb, SIZE), actor(obs_state, 0)
     pix64 = resize_pixels(pix128, SIZE)

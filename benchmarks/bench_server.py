@@ -26,7 +26,7 @@ from tensordict import TensorDict
 
 from benchmarks._timing import interleaved
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
+    FlowPolicy,
     FlowPolicyConfig,
     Normalizer,
     load_chunked_policy,
@@ -105,7 +105,7 @@ def main(argv: list[str] | None = None) -> dict:
     torch.manual_seed(0)
     root = Path(tempfile.mkdtemp())
     cfg = FlowPolicyConfig(obs_dim=42, action_dim=4)
-    policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(256, 42), torch.rand(256, 4)))
+    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(256, 42), torch.rand(256, 4)))
     save_policy(policy.eval(), root / "ckpt")
     local, _ = load_chunked_policy(root / "ckpt")
     rows = []

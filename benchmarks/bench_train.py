@@ -25,14 +25,14 @@ from tensordict import TensorDict
 from torch.utils.flop_counter import FlopCounterMode
 
 from benchmarks._timing import best_time, machine_line
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 from vlafail_rl.training.data import ChunkWindows
 
 OBS_DIM, ACTION_DIM, DEMOS, LENGTH = 42, 4, 100, 96
 BATCH = 128
 
 
-def build() -> tuple[ChunkedFlowPolicy, ChunkWindows]:
+def build() -> tuple[FlowPolicy, ChunkWindows]:
     torch.manual_seed(0)
     data = TensorDict(
         {"obs": torch.randn(DEMOS, LENGTH, OBS_DIM), "action": torch.rand(DEMOS, LENGTH, 4)},
@@ -40,11 +40,11 @@ def build() -> tuple[ChunkedFlowPolicy, ChunkWindows]:
     )
     cfg = FlowPolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM)
     norm = Normalizer.fit(data["obs"].reshape(-1, OBS_DIM), data["action"].reshape(-1, 4))
-    policy = ChunkedFlowPolicy(cfg, norm).train()
+    policy = FlowPolicy(cfg, norm).train()
     return policy, ChunkWindows(data, cfg.chunk_length)
 
 
-def step_flops(policy: ChunkedFlowPolicy, windows: ChunkWindows) -> int:
+def step_flops(policy: FlowPolicy, windows: ChunkWindows) -> int:
     batch = windows.batch(torch.arange(BATCH))
     with FlopCounterMode(display=False) as counter:
         loss, _ = policy(batch)
@@ -63,7 +63,7 @@ def layer_throughput(rows: int, width: int) -> float:
     return best
 
 
-def parts(policy: ChunkedFlowPolicy, windows: ChunkWindows, rounds: int) -> dict[str, float]:
+def parts(policy: FlowPolicy, windows: ChunkWindows, rounds: int) -> dict[str, float]:
     """Best seconds of each part of a training step, and of the whole step."""
     gen = torch.Generator().manual_seed(0)
     trained = [p for p in policy.parameters() if p.requires_grad]

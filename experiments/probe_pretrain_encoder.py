@@ -27,12 +27,12 @@ import torch
 
 from vlafail_rl._numerics import flush_denormals
 from vlafail_rl.data.demos import load_dataset
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 
 TRAIN_DEMOS, FRAMES, BATCH = 90, 80, 128
 
 
-def first_frame_error(policy: ChunkedFlowPolicy, pixels, object_pos) -> str:
+def first_frame_error(policy: FlowPolicy, pixels, object_pos) -> str:
     with torch.no_grad():
         predicted = policy.object_head(policy.image_encoder(pixels)[:, 0]) / 10
     error = (predicted - object_pos).abs().mean(0) * 100
@@ -52,7 +52,7 @@ def main(data_dir: str, steps: int) -> None:
     )
     obs = data["obs"].reshape(-1, doc["obs_dim"])
     normalizer = Normalizer.fit(obs, data["action"].reshape(-1, doc["action_dim"]))
-    policy = ChunkedFlowPolicy(config, normalizer)  # only its encoder and head train here
+    policy = FlowPolicy(config, normalizer)  # only its encoder and head train here
     pix = data["pixels"][:TRAIN_DEMOS, :FRAMES].reshape(-1, size, size, 3).clone()
     pos = data["object_pos"][:TRAIN_DEMOS, :FRAMES].reshape(-1, 3).clone()
     params = [*policy.image_encoder.parameters(), *policy.object_head.parameters()]

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from vlafail_rl.detectors import LLMDStatistics
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, save_policy
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 
 
 @pytest.fixture(autouse=True)
@@ -34,7 +34,7 @@ def ckpt(tmp_path_factory):
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=42, action_dim=4, width=32, depth=1, heads=2)
     norm = Normalizer.fit(torch.randn(64, 42), torch.randn(64, 4) * 0.3)
-    policy = ChunkedFlowPolicy(cfg, norm).eval()
+    policy = FlowPolicy(cfg, norm).eval()
     fp = save_policy(policy, root / "ckpt")
     stats = LLMDStatistics.fit(
         [policy.last_layer_features(torch.randn(256, 42))],

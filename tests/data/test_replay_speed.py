@@ -1,7 +1,7 @@
 """Replay in blocks of samples gives the scores of the one-pass definition, bit for bit.
 
 The reference below is the replay as defined (and as it ran before blocks): all ``T * n``
-samples of an episode in one :meth:`ChunkedFlowPolicy.predict_action_chunk` from one draw of
+samples of an episode in one :meth:`FlowPolicy.predict_action_chunk` from one draw of
 the episode's generator, then Diff's flow times and noises from the same generator, one
 velocity pass over all ``T * n`` evaluations. ``benchmarks/bench_replay.py`` measures the
 speed; these tests pin that the faster path changes no value, at 1 and 2 threads.
@@ -18,7 +18,7 @@ import torch
 from vlafail_rl.data.replay import replay_scores
 from vlafail_rl.data.rollouts import Episode
 from vlafail_rl.detectors import ace_cell_size, ace_scores, stac_scores
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 from vlafail_rl.policies.flow import REPLAY_BLOCK
 
 THREADS = [1, 2] if (os.cpu_count() or 1) >= 2 else [1]
@@ -35,13 +35,13 @@ def torch_threads(n: int):
         torch.set_num_threads(previous)
 
 
-def make_policy(**arch) -> ChunkedFlowPolicy:
+def make_policy(**arch) -> FlowPolicy:
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=42, action_dim=4, **arch)
-    return ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(64, 42), torch.randn(64, 4))).eval()
+    return FlowPolicy(cfg, Normalizer.fit(torch.randn(64, 42), torch.randn(64, 4))).eval()
 
 
-def make_episode(policy: ChunkedFlowPolicy, steps: int) -> Episode:
+def make_episode(policy: FlowPolicy, steps: int) -> Episode:
     gen = torch.Generator().manual_seed(7)
     obs = torch.randn(steps, 42, generator=gen)
     chunks = policy.predict_action_chunk(obs, generator=gen)
@@ -49,7 +49,7 @@ def make_episode(policy: ChunkedFlowPolicy, steps: int) -> Episode:
 
 
 def reference_scores(
-    policy: ChunkedFlowPolicy, episode: Episode, n: int, cell: torch.Tensor, seed: int
+    policy: FlowPolicy, episode: Episode, n: int, cell: torch.Tensor, seed: int
 ) -> dict[str, torch.Tensor]:
     """ACE, STAC and Diff from their definitions, every policy call in one pass."""
     obs, executed = episode.steps["observation"], episode.steps["chunk"]

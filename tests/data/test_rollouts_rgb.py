@@ -21,8 +21,8 @@ from vlafail_rl.data.rollouts import (
 from vlafail_rl.detectors import LLMDStatistics, acc_scores
 from vlafail_rl.envs import ManiSkillEnv
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
-    FlowChunkedPolicy,
+    FlowPolicy,
+    FlowPolicyAdapter,
     FlowPolicyConfig,
     Normalizer,
     load_chunked_policy,
@@ -46,7 +46,7 @@ def rgb_ckpt(tmp_path_factory):
         obs_dim=obs_dim, action_dim=4, width=32, depth=1, heads=2, image_size=SIZE
     )
     norm = Normalizer.fit(torch.randn(64, obs_dim), torch.randn(64, 4) * 0.3)
-    policy = ChunkedFlowPolicy(cfg, norm).eval()
+    policy = FlowPolicy(cfg, norm).eval()
     fp = save_policy(policy, root / "ckpt")
     batch = TensorDict(
         {
@@ -56,7 +56,7 @@ def rgb_ckpt(tmp_path_factory):
         [256],
     )
     with torch.no_grad():
-        feats = FlowChunkedPolicy(policy).llmd_features(batch)
+        feats = FlowPolicyAdapter(policy).llmd_features(batch)
     stats = LLMDStatistics.fit([feats], checkpoint_fingerprint=fp, noise_seed=cfg.noise_seed)
     stats.save(root / "stats.safetensors")
     return root / "ckpt", root / "stats.safetensors"

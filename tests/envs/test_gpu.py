@@ -74,7 +74,7 @@ def test_end_on_success_in_batched_envs_terminates_exactly_the_succeeding_envs()
 def test_batched_rgb_envs_render_once_per_query_and_feed_an_image_policy():
     """GPU simulation with batched rendering: an image policy's chunks on num_envs envs; the
     once-per-query render gives the images and states of rendering every control step."""
-    from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer, PolicyActor
+    from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, PolicyActor
 
     outs = []
     for every in (False, True):
@@ -83,7 +83,7 @@ def test_batched_rgb_envs_render_once_per_query_and_feed_an_image_policy():
         torch.manual_seed(0)
         cfg = FlowPolicyConfig(obs_dim=obs_dim, action_dim=4, width=32, depth=1, heads=2,
                                image_size=64)  # fmt: skip
-        policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, obs_dim), torch.rand(9, 4)))
+        policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(9, obs_dim), torch.rand(9, 4)))
         actor = PolicyActor(policy.eval().to(env.device), noise="fixed")
         outs.append(env.rollout(3, actor, break_when_any_done=False).cpu())
         env.close()

@@ -1,4 +1,4 @@
-"""ChunkedFlowPolicy: shapes, config checks, the detector interface, checkpoints."""
+"""FlowPolicy: shapes, config checks, the detector interface, checkpoints."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
+    FlowPolicy,
     FlowPolicyConfig,
     Normalizer,
     checkpoint_fingerprint,
@@ -15,12 +15,12 @@ from vlafail_rl.policies import (
 )
 
 
-def tiny(**kw) -> ChunkedFlowPolicy:
+def tiny(**kw) -> FlowPolicy:
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=2, heads=2, **kw)
     gen = torch.Generator().manual_seed(1)
     norm = Normalizer.fit(torch.randn(64, 6, generator=gen) * 2, torch.rand(64, 4, generator=gen))
-    return ChunkedFlowPolicy(cfg, norm).eval()
+    return FlowPolicy(cfg, norm).eval()
 
 
 def test_shapes():
@@ -128,7 +128,7 @@ def test_with_noise_seed_changes_only_a0_star():
     expected = torch.randn(c.chunk_length, c.action_dim, generator=torch.Generator().manual_seed(7))
     assert torch.equal(q.fixed_noise, expected)
     # the same as a policy built with noise_seed=7 carrying p's weights
-    r = ChunkedFlowPolicy(FlowPolicyConfig(**{**c.to_dict(), "noise_seed": 7}), p.normalizer)
+    r = FlowPolicy(FlowPolicyConfig(**{**c.to_dict(), "noise_seed": 7}), p.normalizer)
     r.load_state_dict({k: v for k, v in p.state_dict().items() if k != "fixed_noise"}, strict=False)
     r.eval()
     obs = torch.randn(5, c.obs_dim)
@@ -179,7 +179,7 @@ def test_image_pool_names_agree_between_policy_and_training_config():
     assert PolicyArch().image_pool == FlowPolicyConfig(obs_dim=1, action_dim=1).image_pool
 
 
-def image_tiny(**kw) -> ChunkedFlowPolicy:
+def image_tiny(**kw) -> FlowPolicy:
     return tiny(image_size=16, **kw)
 
 

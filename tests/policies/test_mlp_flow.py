@@ -1,5 +1,5 @@
 """MLPFlowPolicy: the ChunkedPolicy protocol implemented by a policy that shares nothing with
-ChunkedFlowPolicy (its own network, time convention, normaliser, checkpoint format and
+FlowPolicy (its own network, time convention, normaliser, checkpoint format and
 fingerprint), with LLMD features from a FeatureTap on its final projection."""
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ import torch
 from torchrl.collectors import Collector
 
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyActor, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyActor, FlowPolicyConfig, Normalizer
 
 pytestmark = pytest.mark.slow
 
@@ -20,9 +20,7 @@ def test_collector_rollouts_carry_chunks_and_features():
     obs_dim = env.observation_spec["observation"].shape[-1]
     env.close()
     cfg = FlowPolicyConfig(obs_dim=obs_dim, action_dim=4, width=32, depth=1, heads=2)
-    policy = ChunkedFlowPolicy(
-        cfg, Normalizer.fit(torch.randn(64, obs_dim), torch.rand(64, 4) * 0.2)
-    )
+    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(64, obs_dim), torch.rand(64, 4) * 0.2))
     actor = FlowPolicyActor(policy, noise="fixed")
     collector = Collector(make, actor, frames_per_batch=6, total_frames=12)
     batches = list(collector)

@@ -11,7 +11,7 @@ import torch
 from tensordict import TensorDict
 
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
+    FlowPolicy,
     FlowPolicyConfig,
     Normalizer,
     load_chunked_policy,
@@ -27,7 +27,7 @@ from vlafail_rl.policies.wire import PROTOCOL, WireError, decode, encode
 def served_path(tmp_path_factory):
     torch.manual_seed(0)
     cfg = FlowPolicyConfig(obs_dim=12, action_dim=4, width=32, depth=1, heads=2)
-    policy = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(64, 12), torch.randn(64, 4)))
+    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(64, 12), torch.randn(64, 4)))
     path = tmp_path_factory.mktemp("served") / "ckpt"
     save_policy(policy.eval(), path)
     return path

@@ -1,4 +1,4 @@
-"""scripts/second_policy.py on a tiny real run: a policy that is not ChunkedFlowPolicy (the MLP
+"""scripts/second_policy.py on a tiny real run: a policy that is not FlowPolicy (the MLP
 flow policy, its own checkpoint format) goes through demos -> train -> fit-llmd -> collect ->
 calibrate -> score -> evaluate -> report with nothing but its checkpoint path."""
 

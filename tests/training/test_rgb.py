@@ -52,7 +52,7 @@ def test_chunk_windows_carry_pixels():
 
 
 def test_cached_image_tokens_are_the_encoders_and_give_the_same_loss():
-    from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+    from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
 
     torch.manual_seed(0)
     n, t = 2, 6
@@ -70,7 +70,7 @@ def test_cached_image_tokens_are_the_encoders_and_give_the_same_loss():
         image_size=16, object_head=True,
     )  # fmt: skip
     norm = Normalizer.fit(data["obs"].reshape(-1, 4), data["action"].reshape(-1, 2))
-    policy = ChunkedFlowPolicy(config, norm)
+    policy = FlowPolicy(config, norm)
     w = ChunkWindows(data, 3)
     assert w.frames_per_demo == t
     idx = torch.tensor([0, 5, 7, 11])

@@ -13,7 +13,7 @@ from vlafail_rl.data.replay import replay_scores
 from vlafail_rl.data.rollouts import Episode
 from vlafail_rl.detectors import ace_cell_size, sample_diff_inputs, stac_scores
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyActor, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyActor, FlowPolicyConfig, Normalizer
 from vlafail_rl.transforms import ACEScore, DiffScore, STACScore, baseline_generator_seed
 
 pytestmark = pytest.mark.slow
@@ -31,7 +31,7 @@ def policy():
     norm = Normalizer.fit(
         torch.randn(64, 42, generator=gen), torch.randn(64, 4, generator=gen) * 0.3
     )
-    return ChunkedFlowPolicy(cfg, norm).eval()
+    return FlowPolicy(cfg, norm).eval()
 
 
 def baselines(policy, seed=0):

@@ -12,7 +12,7 @@ from torchrl.envs.utils import check_env_specs
 from vlafail_rl.calibration import calibrate
 from vlafail_rl.detectors import LLMDStatistics, acc_scores
 from vlafail_rl.envs import ChunkConfig, ManiSkillEnv
-from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyActor, FlowPolicyConfig, Normalizer
+from vlafail_rl.policies import FlowPolicy, FlowPolicyActor, FlowPolicyConfig, Normalizer
 from vlafail_rl.transforms import ACCScore, FailureMonitor, LLMDScore
 
 pytestmark = pytest.mark.slow
@@ -28,7 +28,7 @@ def policy():
     norm = Normalizer.fit(
         torch.randn(64, 42, generator=gen), torch.randn(64, 4, generator=gen) * 0.3
     )
-    return ChunkedFlowPolicy(cfg, norm).eval()
+    return FlowPolicy(cfg, norm).eval()
 
 
 @pytest.fixture(scope="module")

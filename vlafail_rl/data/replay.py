@@ -29,8 +29,8 @@ from vlafail_rl._io import OutputLock, atomic_write
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.rollouts import Episode, load_rollouts
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
     ChunkedPolicy,
+    FlowPolicy,
     as_chunked_policy,
     load_chunked_policy,
     require,
@@ -88,7 +88,7 @@ class ReplayContext:
 
 
 def replay_scores(
-    policy: ChunkedPolicy | ChunkedFlowPolicy,
+    policy: ChunkedPolicy | FlowPolicy,
     episode: Episode,
     detectors: tuple[str, ...],
     samples: int,

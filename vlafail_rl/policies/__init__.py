@@ -3,10 +3,12 @@
 - :class:`ChunkedPolicy` (:mod:`vlafail_rl.policies.interface`): the protocol everything
   outside this package depends on; :func:`load_chunked_policy` loads any registered
   checkpoint format as one, :func:`register_policy_format` adds a format.
-- :class:`ChunkedFlowPolicy`: the project's transformer action expert over H noisy action
-  tokens; LeRobot-style ``reset`` / ``forward`` / ``predict_action_chunk`` / ``select_action``,
-  plus ``last_layer_features`` (LLMD), ``sample_chunks`` and ``flow_loss`` (the baselines);
-  :class:`FlowChunkedPolicy` is its protocol view.
+- :class:`FlowPolicy` (with :class:`FlowPolicyConfig`; formerly ``ChunkedFlowPolicy``, a name
+  that keeps working with a DeprecationWarning until 0.3): the project's transformer action
+  expert over H noisy action tokens; LeRobot-style ``reset`` / ``forward`` /
+  ``predict_action_chunk`` / ``select_action``, plus ``last_layer_features`` (LLMD),
+  ``sample_chunks`` and ``flow_loss`` (the baselines); :class:`FlowPolicyAdapter` (formerly
+  ``FlowChunkedPolicy``) is its protocol view.
 - :class:`PolicyActor` (also ``FlowPolicyActor``): any chunked policy as a TorchRL actor.
 - :class:`Normalizer`: statistics kept outside the model.
 - :func:`save_policy` / :func:`load_policy`: safetensors checkpoints with a fingerprint.
@@ -19,11 +21,11 @@ from vlafail_rl._lazy import lazy_exports
 __getattr__, __dir__ = lazy_exports(
     __name__,
     {
-        "ChunkedFlowPolicy": "flow",
+        "FlowPolicy": "flow",
         "ChunkedPolicy": "interface",
         "FeatureTap": "tap",
         "FeatureTapError": "tap",
-        "FlowChunkedPolicy": "module",
+        "FlowPolicyAdapter": "module",
         "FlowPolicyActor": "module",
         "FlowPolicyConfig": "flow",
         "MLPFlowConfig": "mlp_flow",
@@ -50,15 +52,19 @@ __getattr__, __dir__ = lazy_exports(
         "save_mlp_flow": "mlp_flow",
         "save_policy": "checkpoint",
     },
+    renamed={
+        "ChunkedFlowPolicy": ("FlowPolicy", "0.3"),
+        "FlowChunkedPolicy": ("FlowPolicyAdapter", "0.3"),
+    },
 )
 
 __all__ = [
-    "ChunkedFlowPolicy",
     "ChunkedPolicy",
     "FeatureTap",
     "FeatureTapError",
-    "FlowChunkedPolicy",
+    "FlowPolicy",
     "FlowPolicyActor",
+    "FlowPolicyAdapter",
     "FlowPolicyConfig",
     "MLPFlowConfig",
     "MLPFlowPolicy",

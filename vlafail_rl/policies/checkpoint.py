@@ -24,7 +24,7 @@ from vlafail_rl._io import (
     load_tensors,
     read_json,
 )
-from vlafail_rl.policies.flow import ChunkedFlowPolicy, FlowPolicyConfig
+from vlafail_rl.policies.flow import FlowPolicy, FlowPolicyConfig
 from vlafail_rl.policies.normalizer import Normalizer
 
 __all__ = ["checkpoint_fingerprint", "load_policy", "save_policy"]
@@ -53,9 +53,7 @@ def checkpoint_fingerprint(path: str | Path) -> str:
     return h.hexdigest()[:16]
 
 
-def save_policy(
-    policy: ChunkedFlowPolicy, path: str | Path, meta: dict[str, Any] | None = None
-) -> str:
+def save_policy(policy: FlowPolicy, path: str | Path, meta: dict[str, Any] | None = None) -> str:
     """Writes a checkpoint directory atomically file by file; returns its fingerprint."""
     path = check_output_dir(path, "checkpoint folder")
     state = {k: v.detach().cpu().contiguous() for k, v in policy.state_dict().items()}
@@ -66,7 +64,7 @@ def save_policy(
     return checkpoint_fingerprint(path)
 
 
-def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolicy, dict[str, Any]]:
+def load_policy(path: str | Path, device: str = "cpu") -> tuple[FlowPolicy, dict[str, Any]]:
     """Loads a checkpoint (no code executed); returns the policy (eval mode) and its metadata.
 
     Raises:
@@ -92,7 +90,7 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[ChunkedFlowPolic
         raise ValueError(f"{cfg_path} has an invalid policy config: {err}") from None
     norm_path = path / "normalizer.safetensors"
     norm = Normalizer.from_tensors(load_tensors(norm_path, "policy normaliser"), norm_path)
-    policy = ChunkedFlowPolicy(config, norm)
+    policy = FlowPolicy(config, norm)
     weights_path = path / "model.safetensors"
     try:
         policy.load_state_dict(load_tensors(weights_path, "policy weights"))

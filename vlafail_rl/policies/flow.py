@@ -1,9 +1,9 @@
-"""ChunkedFlowPolicy: a small flow-matching action expert with the structure LLMD needs.
+"""FlowPolicy: a small flow-matching action expert with the structure LLMD needs.
 
 The faithful small counterpart of a VLA's action expert (pi0.5, X-VLA): a transformer over the
 H noisy action tokens, conditioned on observation tokens and the flow time, whose *final linear
 layer* maps each token's F-dimensional feature to one action (the velocity of that token). LLMD
-reads the input of that layer, :meth:`ChunkedFlowPolicy.last_layer_features`; ACC reads the
+reads the input of that layer, :meth:`FlowPolicy.last_layer_features`; ACC reads the
 overlapping chunks.
 
 Flow matching (the paper's convention): ``a_t = (1 - t) a_0 + t a_1`` between prior noise
@@ -31,7 +31,7 @@ from torch import nn
 
 from vlafail_rl.policies.normalizer import Normalizer
 
-__all__ = ["IMAGE_POOLS", "REPLAY_BLOCK", "ChunkedFlowPolicy", "FlowPolicyConfig", "NoiseMode"]
+__all__ = ["IMAGE_POOLS", "REPLAY_BLOCK", "FlowPolicy", "FlowPolicyConfig", "NoiseMode"]
 
 IMAGE_POOLS = ("spatial-softmax", "mean")
 
@@ -39,8 +39,8 @@ NoiseMode = Literal["random", "fixed", "parallel"]
 _NOISE_MODES = ("random", "fixed", "parallel")
 
 REPLAY_BLOCK = 64
-"""Policy samples per forward pass in :meth:`ChunkedFlowPolicy.sample_chunks` and
-:meth:`ChunkedFlowPolicy.flow_loss` (the replayed baselines, 32 samples per query).
+"""Policy samples per forward pass in :meth:`FlowPolicy.sample_chunks` and
+:meth:`FlowPolicy.flow_loss` (the replayed baselines, 32 samples per query).
 
 One pass over a whole episode (12 queries x 32 samples x 18 tokens) spills the activations
 out of the cores' caches; passes of two queries' samples keep them there, 1.15-1.4x faster
@@ -222,7 +222,7 @@ class _ImageEncoder(nn.Module):
         return self.net(x).unsqueeze(1)
 
 
-class ChunkedFlowPolicy(nn.Module):
+class FlowPolicy(nn.Module):
     """Chunked flow-matching policy with LeRobot-style methods and the detector interface.
 
     Observations passed to the public methods are raw (the :class:`Normalizer` is applied
@@ -232,7 +232,7 @@ class ChunkedFlowPolicy(nn.Module):
     Example:
         >>> cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=1, heads=2)
         >>> norm = Normalizer.fit(torch.randn(50, 6), torch.rand(50, 4))
-        >>> policy = ChunkedFlowPolicy(cfg, norm)
+        >>> policy = FlowPolicy(cfg, norm)
         >>> policy.predict_action_chunk(torch.randn(3, 6), noise="fixed").shape
         torch.Size([3, 16, 4])
         >>> policy.last_layer_features(torch.randn(3, 6)).shape
@@ -505,7 +505,7 @@ class ChunkedFlowPolicy(nn.Module):
         a0 = self.fixed_noise if noise is None else noise.to(self.fixed_noise)
         return self._features(self._context(obs, pixels), a0.expand(b, -1, -1), t)
 
-    def with_noise_seed(self, noise_seed: int) -> ChunkedFlowPolicy:
+    def with_noise_seed(self, noise_seed: int) -> FlowPolicy:
         """A copy of this policy whose fixed prior noise ``a0*`` is drawn from ``noise_seed``.
 
         The weights are shared in value (copied); only ``a0*`` and ``config.noise_seed``
@@ -515,7 +515,7 @@ class ChunkedFlowPolicy(nn.Module):
             >>> from vlafail_rl.policies import Normalizer
             >>> cfg = FlowPolicyConfig(obs_dim=3, action_dim=2, width=16, heads=2,
             ...     chunk_length=4, executed=2)
-            >>> p = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(8, 3), torch.randn(8, 2)))
+            >>> p = FlowPolicy(cfg, Normalizer.fit(torch.randn(8, 3), torch.randn(8, 2)))
             >>> q = p.with_noise_seed(5)
             >>> q.config.noise_seed, bool((q.fixed_noise == p.fixed_noise).all())
             (5, False)

@@ -40,12 +40,12 @@ def registered_policy_formats() -> list[str]:
 
 
 def _load_flow_policy(path: Path, device: str) -> tuple[ChunkedPolicy, dict[str, Any]]:
-    """The project's own ChunkedFlowPolicy checkpoints, through their protocol view."""
+    """The project's own FlowPolicy checkpoints, through their protocol view."""
     from vlafail_rl.policies.checkpoint import load_policy
-    from vlafail_rl.policies.module import FlowChunkedPolicy
+    from vlafail_rl.policies.module import FlowPolicyAdapter
 
     policy, meta = load_policy(path, device)
-    return FlowChunkedPolicy(policy), meta
+    return FlowPolicyAdapter(policy), meta
 
 
 def _register_builtin() -> None:

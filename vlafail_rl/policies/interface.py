@@ -232,7 +232,7 @@ def check_env_inputs(
 
 def noise_from_seed(policy: ChunkedPolicy, seed: int) -> torch.Tensor:
     """A prior noise sample ``[H, D_noise]`` drawn from ``seed`` (``torch.Generator``), the
-    way :class:`~vlafail_rl.policies.ChunkedFlowPolicy` draws its ``a0*``: LLMD under another
+    way :class:`~vlafail_rl.policies.FlowPolicy` draws its ``a0*``: LLMD under another
     ``a0*`` seed is ``policy.llmd_features(batch, noise_from_seed(policy, s).expand(B, ...))``.
     """
     gen = torch.Generator().manual_seed(int(seed))

@@ -1,8 +1,8 @@
-"""MLPFlowPolicy: a second chunked flow-matching policy, built apart from ChunkedFlowPolicy.
+"""MLPFlowPolicy: a second chunked flow-matching policy, built apart from FlowPolicy.
 
 It exists to show that vlafail needs nothing of a policy but the
 :class:`~vlafail_rl.policies.interface.ChunkedPolicy` protocol: it shares no class with
-:class:`~vlafail_rl.policies.ChunkedFlowPolicy`, has its own checkpoint format
+:class:`~vlafail_rl.policies.FlowPolicy`, has its own checkpoint format
 (``"vlafail-mlp-flow"``), its own normalisation statistics and its own fingerprint, follows
 another flow-time convention, and provides its LLMD features through a
 :class:`~vlafail_rl.policies.tap.FeatureTap` on its final projection instead of a method of

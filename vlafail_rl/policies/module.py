@@ -1,13 +1,13 @@
 """The policy as a TensorDict module for TorchRL envs and collectors.
 
-- :class:`FlowChunkedPolicy`: the project's :class:`ChunkedFlowPolicy` seen through the
+- :class:`FlowPolicyAdapter`: the project's :class:`FlowPolicy` seen through the
   :class:`~vlafail_rl.policies.interface.ChunkedPolicy` protocol (what every consumer
   outside ``policies/`` uses);
 - :class:`PolicyActor`: any ``ChunkedPolicy`` as a TorchRL actor writing the chunk and the
   LLMD features (``FlowPolicyActor`` is the same class, under its first name).
 
 :func:`resize_pixels` is the one image resize of the RGB path: demo recording stores camera
-images at the dataset's ``image_size`` with it, and :class:`FlowChunkedPolicy` brings the env's
+images at the dataset's ``image_size`` with it, and :class:`FlowPolicyAdapter` brings the env's
 camera images to the policy's ``image_size`` with it, so training and run-time inputs match
 bit for bit.
 """
@@ -19,10 +19,10 @@ import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from vlafail_rl.policies.flow import ChunkedFlowPolicy, FlowPolicyConfig, NoiseMode
+from vlafail_rl.policies.flow import FlowPolicy, FlowPolicyConfig, NoiseMode
 from vlafail_rl.policies.interface import ChunkedPolicy, check_policy, policy_batch
 
-__all__ = ["FlowChunkedPolicy", "FlowPolicyActor", "PolicyActor", "resize_pixels"]
+__all__ = ["FlowPolicyActor", "FlowPolicyAdapter", "PolicyActor", "resize_pixels"]
 
 
 def resize_pixels(pixels: torch.Tensor, size: int) -> torch.Tensor:
@@ -55,8 +55,8 @@ def resize_pixels(pixels: torch.Tensor, size: int) -> torch.Tensor:
     return out.reshape(*lead, size, size, 3).contiguous()
 
 
-class FlowChunkedPolicy:
-    """A :class:`ChunkedFlowPolicy` as a :class:`~vlafail_rl.policies.interface.ChunkedPolicy`.
+class FlowPolicyAdapter:
+    """A :class:`FlowPolicy` as a :class:`~vlafail_rl.policies.interface.ChunkedPolicy`.
 
     Reads ``observation_key`` (and, for a policy with an image encoder, ``pixels_key``:
     channel-last uint8 images of any side, resized to the policy's ``image_size`` with
@@ -66,8 +66,8 @@ class FlowChunkedPolicy:
         >>> from tensordict import TensorDict
         >>> from vlafail_rl.policies import FlowPolicyConfig, Normalizer
         >>> cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=1, heads=2)
-        >>> pol = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
-        >>> p = FlowChunkedPolicy(pol)
+        >>> pol = FlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
+        >>> p = FlowPolicyAdapter(pol)
         >>> batch = TensorDict({"observation": torch.randn(3, 6)}, [3])
         >>> p.predict_action_chunk(batch).shape, p.llmd_features(batch).shape
         (torch.Size([3, 16, 4]), torch.Size([3, 16, 32]))
@@ -75,7 +75,7 @@ class FlowChunkedPolicy:
 
     def __init__(
         self,
-        policy: ChunkedFlowPolicy,
+        policy: FlowPolicy,
         observation_key: str = "observation",
         pixels_key: str = "pixels",
     ) -> None:
@@ -190,20 +190,20 @@ class FlowChunkedPolicy:
         with torch.no_grad():
             return self.module.flow_loss(obs, chunks, t, noise, pixels)
 
-    def eval(self) -> FlowChunkedPolicy:
+    def eval(self) -> FlowPolicyAdapter:
         self.module.eval()
         return self
 
 
 def as_chunked_policy(
-    policy: ChunkedFlowPolicy | ChunkedPolicy,
+    policy: FlowPolicy | ChunkedPolicy,
     observation_key: str = "observation",
     pixels_key: str = "pixels",
 ) -> ChunkedPolicy:
-    """The protocol view of a policy: the project's :class:`ChunkedFlowPolicy` is wrapped
+    """The protocol view of a policy: the project's :class:`FlowPolicy` is wrapped
     (reading ``observation_key`` and ``pixels_key``), any other is checked and returned."""
-    if isinstance(policy, ChunkedFlowPolicy):
-        return FlowChunkedPolicy(policy, observation_key, pixels_key)
+    if isinstance(policy, FlowPolicy):
+        return FlowPolicyAdapter(policy, observation_key, pixels_key)
     return check_policy(policy)
 
 
@@ -213,7 +213,7 @@ class PolicyActor(TensorDictModuleBase):
 
     Args:
         policy: a :class:`~vlafail_rl.policies.interface.ChunkedPolicy` (or the project's
-            :class:`ChunkedFlowPolicy`, wrapped in :class:`FlowChunkedPolicy`).
+            :class:`FlowPolicy`, wrapped in :class:`FlowPolicyAdapter`).
         noise: ``"fixed"`` (start from ``a0*``: deterministic, and LLMD comes free),
             ``"parallel"`` (random start; the features from ``a0*`` in the same batched pass
             where the policy allows it) or ``"random"`` (random start; features separately).
@@ -229,7 +229,7 @@ class PolicyActor(TensorDictModuleBase):
         >>> from tensordict import TensorDict
         >>> from vlafail_rl.policies import FlowPolicyConfig, Normalizer
         >>> cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=1, heads=2)
-        >>> pol = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
+        >>> pol = FlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
         >>> td = PolicyActor(pol)(TensorDict({"observation": torch.randn(6)}, []))
         >>> td["action"].shape, td["llmd_features"].shape
         (torch.Size([16, 4]), torch.Size([16, 32]))
@@ -237,7 +237,7 @@ class PolicyActor(TensorDictModuleBase):
 
     def __init__(
         self,
-        policy: ChunkedFlowPolicy | ChunkedPolicy,
+        policy: FlowPolicy | ChunkedPolicy,
         noise: NoiseMode = "fixed",
         features: bool = True,
         action_key: str = "action",

@@ -8,7 +8,7 @@ import torch
 
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs import ChunkConfig, make_env
-from vlafail_rl.policies.flow import ChunkedFlowPolicy, NoiseMode
+from vlafail_rl.policies.flow import FlowPolicy, NoiseMode
 from vlafail_rl.policies.interface import ChunkedPolicy
 from vlafail_rl.policies.module import FlowPolicyActor, as_chunked_policy
 
@@ -28,7 +28,7 @@ class SuccessRate:
 
 
 def evaluate_success(
-    policy: ChunkedFlowPolicy | ChunkedPolicy,
+    policy: FlowPolicy | ChunkedPolicy,
     task: str,
     suite: str = "id",
     episodes: int = 50,

@@ -14,8 +14,8 @@ from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.detectors import LLMDStatistics
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
     ChunkedPolicy,
+    FlowPolicy,
     as_chunked_policy,
     load_chunked_policy,
     noise_from_seed,
@@ -44,7 +44,7 @@ def _feature_batches(
 
 
 def fit_llmd(
-    policy: ChunkedPolicy | ChunkedFlowPolicy,
+    policy: ChunkedPolicy | FlowPolicy,
     obs: torch.Tensor,
     fingerprint: str,
     lam: float = 1e-6,

@@ -1,5 +1,5 @@
 """One trainer for every task and observation mode: fine-tune (or train from scratch) a
-ChunkedFlowPolicy on demos.
+FlowPolicy on demos.
 
 The dataset decides the observation mode: state demos give a state policy; RGB demos (with
 ``pixels``) give a policy with an image encoder of the dataset's ``image_size``, trained on the
@@ -32,7 +32,7 @@ from vlafail_rl._numerics import flush_denormals
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
+    FlowPolicy,
     FlowPolicyConfig,
     Normalizer,
     load_policy,
@@ -128,7 +128,7 @@ def _data_image_size(data: Any, doc: dict) -> int:
     return int(data["pixels"].shape[-2])
 
 
-def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
+def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> FlowPolicy:
     image_size = _data_image_size(data, doc)
     if cfg.init_from is not None:
         policy, _ = load_policy(cfg.init_from)
@@ -161,11 +161,11 @@ def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> ChunkedFlowPolicy:
         **arch,
     )
     normalizer = Normalizer.fit(torch.as_tensor(data["obs"]), torch.as_tensor(data["action"]))
-    return ChunkedFlowPolicy(config, normalizer)
+    return FlowPolicy(config, normalizer)
 
 
 def _train_encoder(
-    policy: ChunkedFlowPolicy,
+    policy: FlowPolicy,
     windows: ChunkWindows,
     cfg: TrainConfig,
     gen: torch.Generator,

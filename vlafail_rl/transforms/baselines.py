@@ -41,8 +41,8 @@ from torchrl.envs.transforms import Transform
 from vlafail_rl._seeds import baseline_episode_seed, unseeded_episode_seed
 from vlafail_rl.detectors import ACCConfig, ace_scores, mmd_rbf_median, sample_diff_inputs
 from vlafail_rl.policies import (
-    ChunkedFlowPolicy,
     ChunkedPolicy,
+    FlowPolicy,
     as_chunked_policy,
     policy_batch,
     require,
@@ -70,7 +70,7 @@ class _SampledBaseline(Transform):
 
     def __init__(
         self,
-        policy: ChunkedPolicy | ChunkedFlowPolicy,
+        policy: ChunkedPolicy | FlowPolicy,
         samples: int,
         seed: int,
         observation_key: str,
@@ -174,16 +174,16 @@ class ACEScore(_SampledBaseline):
             successful calibration actions).
         samples: sampled chunks per step (the paper: 32).
         seed: base seed of the per-env generators.
-        observation_key, pixels_key: where a :class:`~vlafail_rl.policies.ChunkedFlowPolicy`
+        observation_key, pixels_key: where a :class:`~vlafail_rl.policies.FlowPolicy`
             reads its inputs (any other ``ChunkedPolicy`` reads its own ``in_keys``).
         seed_key: the episode seed the env writes at reset.
         score_key: output (``[*, 1]`` float in ``next``; 0 at reset).
 
     Example:
         >>> import torch
-        >>> from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+        >>> from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
         >>> cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=1, heads=2)
-        >>> pol = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
+        >>> pol = FlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
         >>> t = ACEScore(pol, cell_size=torch.full((4,), 0.1), samples=8)
         >>> t.score_key, t.samples
         ('ace_score', 8)
@@ -191,7 +191,7 @@ class ACEScore(_SampledBaseline):
 
     def __init__(
         self,
-        policy: ChunkedPolicy | ChunkedFlowPolicy,
+        policy: ChunkedPolicy | FlowPolicy,
         cell_size: torch.Tensor,
         samples: int = 32,
         seed: int = 0,
@@ -238,16 +238,16 @@ class STACScore(_SampledBaseline):
 
     Example:
         >>> import torch
-        >>> from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+        >>> from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
         >>> cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=1, heads=2)
-        >>> pol = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
+        >>> pol = FlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
         >>> STACScore(pol, samples=8).overlap
         8
     """
 
     def __init__(
         self,
-        policy: ChunkedPolicy | ChunkedFlowPolicy,
+        policy: ChunkedPolicy | FlowPolicy,
         samples: int = 32,
         overlap: int | None = None,
         cumulative: bool = False,
@@ -310,16 +310,16 @@ class DiffScore(_SampledBaseline):
 
     Example:
         >>> import torch
-        >>> from vlafail_rl.policies import ChunkedFlowPolicy, FlowPolicyConfig, Normalizer
+        >>> from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer
         >>> cfg = FlowPolicyConfig(obs_dim=6, action_dim=4, width=32, depth=1, heads=2)
-        >>> pol = ChunkedFlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
+        >>> pol = FlowPolicy(cfg, Normalizer.fit(torch.randn(9, 6), torch.rand(9, 4)))
         >>> DiffScore(pol).score_key
         'diff_score'
     """
 
     def __init__(
         self,
-        policy: ChunkedPolicy | ChunkedFlowPolicy,
+        policy: ChunkedPolicy | FlowPolicy,
         samples: int = 32,
         seed: int = 0,
         observation_key: str = "observation",
