@@ -4,12 +4,13 @@
 
 Every file of either folder is compared, except W&B's own folders, lock files and the
 trainer's logs. Binary files (episodes, checkpoints, statistics, datasets, figures) must be
-equal byte for byte; where a safetensors file is not, its tensors and metadata are compared to
-say which differs. JSON files are compared value by value, leaving out what records the run
-rather than its results: stage times, cache keys and the inputs hashed into them (``--strict``
-compares those too). Text files (the report) are compared line by line after the two folders'
-paths are replaced by a placeholder, leaving out lines that report times (stage seconds,
-queries per second). Prints a table per kind of file and every difference; exits 1 if any.
+equal byte for byte, but for safetensors files, whose tensors and metadata are compared (the
+order of a header's entries may differ between two writes of the same data). JSON files are
+compared value by value, leaving out what records the run rather than its results: stage and
+training times, cache keys and the inputs hashed into them (``--strict`` compares those too).
+Text files (the report) are compared line by line after the two folders' paths are replaced
+by a placeholder, leaving out lines that report times (stage seconds, queries per second).
+Prints a table per kind of file and every difference; exits 1 if any.
 """
 
 from __future__ import annotations
@@ -26,7 +27,17 @@ from typing import Any
 SKIP_PARTS = {"wandb", "logs", "__pycache__"}
 """Folders whose files record the run, not its results."""
 SKIP_NAMES = {".vlafail.lock", "wandb_group.txt", "wandb_sync.txt"}
-RUN_KEYS = {"seconds", "wall_s", "elapsed", "started", "finished", "date", "timestamp"}
+RUN_KEYS = {
+    "seconds",
+    "train_seconds",
+    "encoder_seconds",
+    "wall_s",
+    "elapsed",
+    "started",
+    "finished",
+    "date",
+    "timestamp",
+}
 """JSON keys that record when or how long (left out unless ``--strict``)."""
 CACHE_KEYS = {"key", "inputs", "preexisting"}
 """A stage file's cache key and the inputs hashed into it (left out unless ``--strict``)."""
@@ -115,7 +126,7 @@ def _safetensors_diff(pa: Path, pb: Path) -> list[str]:
                 out.append(f"tensor {name!r} in one file only")
             elif not torch.equal(fa.get_tensor(name), fb.get_tensor(name)):
                 out.append(f"tensor {name!r} differs")
-    return out or ["bytes differ (same tensors and metadata: header layout)"]
+    return out  # same tensors and metadata: only the header's layout (key order) differs
 
 
 def _text(path: Path, root: Path, strict: bool) -> list[str]:
