@@ -67,10 +67,10 @@ def acc_scores(
     chunks: torch.Tensor,
     executed: int,
     overlap: int | None = None,
-    v_min: float = 1e-3,
-    ema: float = 0.9,
+    v_min: float = ACCConfig.v_min,
+    ema: float = ACCConfig.ema,
     velocity_norm: bool = True,
-    start: str = "zero",
+    start: str = ACCConfig.start,
     *,
     alpha: float | None = None,
 ) -> torch.Tensor:

@@ -191,6 +191,43 @@ def _reading(view: ProtocolView, seeds: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _protocol_readings(
+    cfg: PipelineConfig, task: str, loaded: Sequence[Any]
+) -> tuple[dict[str, Any], dict[str, str]]:
+    """Every seed's scores read under each protocol the episodes allow: the readings, and why
+    a protocol other than the headline one was left out (its test episodes one class only)."""
+    metas = [*loaded[0].calibration_meta, *loaded[0].test_meta]
+    protocols = available_protocols(metas)
+    if cfg.protocol not in protocols:
+        raise RuntimeError(
+            f"{task}: the stored scores cannot be read under protocol {cfg.protocol!r} "
+            "(they lack per-step success); rerun the collection stages with this version"
+        )
+    readings: dict[str, Any] = {}
+    skipped: dict[str, str] = {}
+    for protocol in protocols:
+        seeds = []
+        for ts in loaded:
+            view = protocol_view(
+                ts.calibration, ts.calibration_meta, ts.test, ts.test_meta, protocol
+            )
+            if view.failed.all() or not view.failed.any():
+                why = (
+                    f"{task} ({protocol}): the {view.failed.size} test episodes are all "
+                    f"{'failures' if view.failed.all() else 'successes'}; failure-detection "
+                    "metrics need both (more test episodes or harder suites)"
+                )
+                if protocol == cfg.protocol:
+                    raise RuntimeError(why)
+                logger.warning("%s: this reading is left out", why)
+                skipped[protocol] = why
+                break
+            seeds.append(evaluate_view(view, cfg.calibration.cp_alpha, cfg.calibration.sizes))
+        if protocol not in skipped:
+            readings[protocol] = _reading(view, seeds)
+    return readings, skipped
+
+
 def evaluate_stage(
     cfg: PipelineConfig, task: str, scores: list[dict[str, Any]], cache: StageCache
 ) -> dict[str, Any]:
@@ -207,35 +244,7 @@ def evaluate_stage(
 
     def make(d: Path) -> dict[str, Any]:
         loaded = [load_scores(s["path"]) for s in scores]
-        metas = [*loaded[0].calibration_meta, *loaded[0].test_meta]
-        protocols = available_protocols(metas)
-        if cfg.protocol not in protocols:
-            raise RuntimeError(
-                f"{task}: the stored scores cannot be read under protocol {cfg.protocol!r} "
-                "(they lack per-step success); rerun the collection stages with this version"
-            )
-        readings: dict[str, Any] = {}
-        skipped: dict[str, str] = {}
-        for protocol in protocols:
-            seeds = []
-            for ts in loaded:
-                view = protocol_view(
-                    ts.calibration, ts.calibration_meta, ts.test, ts.test_meta, protocol
-                )
-                if view.failed.all() or not view.failed.any():
-                    why = (
-                        f"{task} ({protocol}): the {view.failed.size} test episodes are all "
-                        f"{'failures' if view.failed.all() else 'successes'}; failure-detection "
-                        "metrics need both (more test episodes or harder suites)"
-                    )
-                    if protocol == cfg.protocol:
-                        raise RuntimeError(why)
-                    logger.warning("%s: this reading is left out", why)
-                    skipped[protocol] = why
-                    break
-                seeds.append(evaluate_view(view, cfg.calibration.cp_alpha, cfg.calibration.sizes))
-            if protocol not in skipped:
-                readings[protocol] = _reading(view, seeds)
+        readings, skipped = _protocol_readings(cfg, task, loaded)
         head = readings[cfg.protocol]
         doc = {
             "task": task,
