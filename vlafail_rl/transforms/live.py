@@ -22,11 +22,4 @@ def acc_transform(ctx: LiveContext) -> ACCScore:
     """ACC's transform with the collection's ACC settings (``ctx.acc``, an ``ACCConfig``)."""
     cfg = ctx.acc
     assert cfg is not None  # LiveContext fills it in
-    return ACCScore(
-        executed=cfg.executed,
-        overlap=cfg.overlap,
-        v_min=cfg.v_min,
-        ema=cfg.ema,
-        velocity_norm=cfg.velocity_norm,
-        start=cfg.start,
-    )
+    return ACCScore.from_config(cfg)

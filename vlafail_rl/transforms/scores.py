@@ -260,6 +260,19 @@ class ACCScore(Transform):
         """The keys of the per-env state: previous chunk, EMA, query count."""
         return (self.prev_chunk_key, self.ema_key, self.count_key)
 
+    @classmethod
+    def from_config(cls, config: ACCConfig, **keys: Any) -> ACCScore:
+        """The transform of one :class:`~vlafail_rl.detectors.ACCConfig`; ``keys`` are the
+        key-name arguments (``positions_key``, ``raw_key``, ``score_key``, ...).
+
+        Example:
+            >>> from vlafail_rl.detectors import ACCConfig
+            >>> ACCScore.from_config(ACCConfig(executed=8, v_min=0.01)).config.v_min
+            0.01
+        """
+        c = config
+        return cls(c.executed, c.overlap, c.v_min, c.ema, c.velocity_norm, start=c.start, **keys)
+
     def settings(self) -> dict[str, Any]:
         """The settings scores depend on, named as a thresholds file's ``bound_to.acc``."""
         c = self.config
@@ -627,12 +640,14 @@ def scored_transforms(
         )
     return Compose(
         LLMDScore(stats, expected_fingerprint=thresholds.bound_to.get("checkpoint")),
-        ACCScore(
-            executed=int(acc["executed"]),
-            overlap=overlap,
-            v_min=float(acc["v_min"]),
-            ema=float(acc["ema"]),
-            start=str(acc.get("start", ACCConfig.start)),
+        ACCScore.from_config(
+            ACCConfig(
+                executed=int(acc["executed"]),
+                overlap=overlap,
+                v_min=float(acc["v_min"]),
+                ema=float(acc["ema"]),
+                start=str(acc.get("start", ACCConfig.start)),
+            )
         ),
         FailureMonitor(thresholds, **monitor_kwargs),
     )
