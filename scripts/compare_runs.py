@@ -39,8 +39,9 @@ RUN_KEYS = {
     "timestamp",
 }
 """JSON keys that record when or how long (left out unless ``--strict``)."""
-CACHE_KEYS = {"key", "inputs", "preexisting"}
-"""A stage file's cache key and the inputs hashed into it (left out unless ``--strict``)."""
+CACHE_KEYS = {"key", "inputs", "preexisting", "files", "output_files", "outputs"}
+"""A stage record's bookkeeping: its cache key, the inputs hashed into it, and the list and
+digests of its output files (which are compared themselves); left out unless ``--strict``."""
 TIMING_LINE = re.compile(r"(\d+(\.\d+)?\s*(s|ms|min)\b)|seconds|/s\b|\bstep/s\b", re.I)
 TEXT_SUFFIXES = {".md", ".html", ".txt", ".csv", ".log"}
 
@@ -108,17 +109,18 @@ def _json_diff(a: Any, b: Any, where: str, ignore: set[str]) -> list[str]:
     return [] if same else [f"{where}: {a!r} vs {b!r}"]
 
 
-def _safetensors_diff(pa: Path, pb: Path) -> list[str]:
+def _safetensors_diff(pa: Path, pb: Path, roots: tuple[Path, Path]) -> list[str]:
     import torch
     from safetensors import safe_open
 
+    def meta(f: Any, root: Path) -> dict[str, str]:
+        return {k: v.replace(str(root.resolve()), "<run>") for k, v in (f.metadata() or {}).items()}
+
     out = []
     with safe_open(str(pa), "pt") as fa, safe_open(str(pb), "pt") as fb:
-        if fa.metadata() != fb.metadata():
-            keys = set(fa.metadata() or {}) | set(fb.metadata() or {})
-            bad = sorted(
-                k for k in keys if (fa.metadata() or {}).get(k) != (fb.metadata() or {}).get(k)
-            )
+        ma, mb = meta(fa, roots[0]), meta(fb, roots[1])
+        if ma != mb:
+            bad = sorted(k for k in set(ma) | set(mb) if ma.get(k) != mb.get(k))
             out.append(f"metadata differs: {', '.join(bad)}")
         names = set(fa.keys()) | set(fb.keys())
         for name in sorted(names):
@@ -151,7 +153,7 @@ def compare_runs(a: Path, b: Path, strict: bool = False) -> Comparison:
             jb = json.loads(pb.read_text().replace(str(b.resolve()), "<run>"))
             result.add(kind, rel, _json_diff(ja, jb, "", ignore)[:5])
         elif pa.suffix == ".safetensors":
-            result.add(kind, rel, _safetensors_diff(pa, pb))
+            result.add(kind, rel, _safetensors_diff(pa, pb, (a, b)))
         elif pa.suffix in TEXT_SUFFIXES:
             la, lb = _text(pa, a, strict), _text(pb, b, strict)
             if la != lb:
