@@ -9,7 +9,8 @@ order of a header's entries may differ between two writes of the same data). JSO
 compared value by value, leaving out what records the run rather than its results: stage and
 training times, cache keys and the inputs hashed into them (``--strict`` compares those too).
 Text files (the report) are compared line by line after the two folders' paths are replaced
-by a placeholder, leaving out lines that report times (stage seconds, queries per second).
+by a placeholder, leaving out lines and sections that report times (the report's stage wall
+times, queries per second).
 Prints a table per kind of file and every difference; exits 1 if any.
 """
 
@@ -43,6 +44,9 @@ CACHE_KEYS = {"key", "inputs", "preexisting", "files", "output_files", "outputs"
 """A stage record's bookkeeping: its cache key, the inputs hashed into it, and the list and
 digests of its output files (which are compared themselves); left out unless ``--strict``."""
 TIMING_LINE = re.compile(r"(\d+(\.\d+)?\s*(s|ms|min)\b)|seconds|/s\b|\bstep/s\b", re.I)
+HEADING = re.compile(r"^(#{1,6} |<h[1-6])")
+TIMING_SECTION = re.compile(r"wall times?|timings?", re.I)
+"""A report section about how long stages took (left out with its lines unless ``--strict``)."""
 TEXT_SUFFIXES = {".md", ".html", ".txt", ".csv", ".log"}
 
 
@@ -132,8 +136,16 @@ def _safetensors_diff(pa: Path, pb: Path, roots: tuple[Path, Path]) -> list[str]
 
 
 def _text(path: Path, root: Path, strict: bool) -> list[str]:
+    """The lines compared: paths replaced; unless ``strict``, without lines that report times
+    and without sections about times (a heading that names wall times, up to the next)."""
     text = path.read_text(errors="replace").replace(str(root.resolve()), "<run>")
-    return [line for line in text.splitlines() if strict or not TIMING_LINE.search(line)]
+    kept, skipping = [], False
+    for line in text.splitlines():
+        if HEADING.match(line.strip()):
+            skipping = bool(TIMING_SECTION.search(line))
+        if strict or not (skipping or TIMING_LINE.search(line)):
+            kept.append(line)
+    return kept
 
 
 def compare_runs(a: Path, b: Path, strict: bool = False) -> Comparison:

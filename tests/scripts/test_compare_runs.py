@@ -39,7 +39,10 @@ def _run(root: Path, *, seconds: float, key: str) -> Path:
         "result": {"path": str(root.resolve() / "T" / "rollouts"), "episodes": 1},
     }
     (root / "T" / "rollouts" / "stage.json").write_text(json.dumps(stage))
-    (root / "report.md").write_text(f"| llmd | 0.25 |\nscores stage: {seconds:.1f} s\n")
+    (root / "report.md").write_text(
+        f"| llmd | 0.25 |\nscores stage: {seconds:.1f} s\n## Stage wall times\n"
+        f"| training | {seconds:.0f} |\n## Reproducibility\n- torch 2.13\n"
+    )
     return root
 
 
@@ -71,12 +74,16 @@ def test_every_changed_result_is_caught(tmp_path, capsys):
     stage = json.loads((b / "T" / "rollouts" / "stage.json").read_text())
     stage["result"]["episodes"] = 2
     (b / "T" / "rollouts" / "stage.json").write_text(json.dumps(stage))
-    (b / "report.md").write_text("| llmd | 0.26 |\nscores stage: 1.0 s\n")
+    (b / "report.md").write_text(
+        "| llmd | 0.26 |\nscores stage: 1.0 s\n## Stage wall times\n| training | 1 |\n"
+        "## Reproducibility\n- torch 2.14\n"
+    )
     shutil.copy(ep, b / "T" / "extra.safetensors")
     assert mod.main([str(a), str(b)]) == 1
     out = capsys.readouterr().out
     assert "tensor 'acc' differs" in out and "metadata differs: acc" in out
     assert ".result.episodes: 1 vs 2" in out
     assert "'| llmd | 0.25 |' vs '| llmd | 0.26 |'" in out
+    assert "'- torch 2.13' vs '- torch 2.14'" in out  # the section after the times is read
     assert "extra.safetensors: only in" in out
     assert "0 of 4 files identical" in out  # W&B's folder is never compared
