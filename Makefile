@@ -52,8 +52,13 @@ $(LR_STAMP): pyproject.toml Makefile
 	$(LR_VENV)/bin/python -m pip install -q --no-deps -e .
 	@touch $@
 
+# The suite runs on TEST_WORKERS processes (pytest-xdist; each test file stays in one worker, so
+# its module fixtures are built once), each torch on one thread unless OMP_NUM_THREADS says
+# otherwise: two 2-thread torch processes on 2 cores slow each other down many times over.
+TEST_WORKERS ?= auto
+
 test: setup
-	$(PY) -m pytest --durations=25
+	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=25
 
 test-fast: setup
 	$(PY) -m pytest -m "not slow"

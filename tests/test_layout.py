@@ -143,3 +143,10 @@ def test_no_import_runs_back_up_the_layers():
     assert not upward, "imports that run back up the layers: " + ", ".join(
         f"{a} -> {b}" for a, b in upward
     )
+
+
+def test_test_files_have_unique_basenames():
+    """pytest imports test files by basename (no packages under tests/): two files of one
+    name stop the whole run at collection."""
+    names = [p.name for p in (PACKAGE.parent / "tests").rglob("test_*.py")]
+    assert sorted(n for n in set(names) if names.count(n) > 1) == []
