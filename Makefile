@@ -55,7 +55,8 @@ $(LR_STAMP): pyproject.toml Makefile
 # The suite runs on TEST_WORKERS processes (pytest-xdist; each test file stays in one worker, so
 # its module fixtures are built once), each torch on one thread unless OMP_NUM_THREADS says
 # otherwise: two 2-thread torch processes on 2 cores slow each other down many times over.
-TEST_WORKERS ?= auto
+# One worker per core, at most 4 (each holds a simulator and torch, 1-2 GB).
+TEST_WORKERS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ "$$n" -gt 4 ] && n=4; echo $$n)
 
 test: setup
 	OMP_NUM_THREADS=$${OMP_NUM_THREADS:-1} $(PY) -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=25
