@@ -110,6 +110,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
         end_on_success=c["protocol"] == "end-on-success",
         obs_mode=c["obs_mode"],
         render_backend="cpu" if c["obs_mode"] == "rgb" else "none",
+        conditioning=c.get("conditioning"),
     )  # task and suite travel as specs: workers need not know the user's registrations
     # The driver loads and checks the statistics and thresholds once and ships the objects,
     # so workers (Ray nodes included) need no shared file system and read no file.
@@ -485,6 +486,7 @@ def _collect(
     from vlafail_rl.detectors import detectors, fail_members
     from vlafail_rl.envs import get_suite, get_task
     from vlafail_rl.policies import PolicyActor
+    from vlafail_rl.policies.interface import conditioning_of
 
     out = Path(cfg.out)
     c = policy
@@ -511,6 +513,7 @@ def _collect(
         "obs_mode": store_meta["obs_mode"],
         "live": detectors("live"),
         "fail_members": fail_members(),
+        "conditioning": conditioning_of(policy),
     }
     makers = [
         functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])

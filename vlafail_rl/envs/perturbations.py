@@ -43,6 +43,7 @@ from vlafail_rl._seeds import PERTURBATION_SALT, perturbation_seed
 if TYPE_CHECKING:
     from vlafail_rl.envs.chunking import ChunkConfig
     from vlafail_rl.envs.registry import SuiteSpec, TaskSpec
+    from vlafail_rl.policies.text import Conditioning
 
 __all__ = [
     "NOISE_SEED_XOR",
@@ -477,11 +478,18 @@ def suite_transforms(
 def make_env(
     task: str | TaskSpec = "PickCube",
     suite: str | SuiteSpec = "id",
+    *,
+    conditioning: Conditioning | None = None,
     **maniskill_kwargs: Any,
 ) -> EnvBase:
     """A task and suite as a TorchRL env: the :class:`~vlafail_rl.envs.ManiSkillEnv` wrapped
     with the suite's perturbation transforms (:func:`suite_transforms`), or the bare env where
     the suite perturbs no observation or action.
+
+    With an instruction-conditioned policy's ``conditioning``
+    (:class:`~vlafail_rl.policies.text.Conditioning`), the observation also carries the
+    task's instruction (:class:`~vlafail_rl.envs.conditioning.InstructionObservation`, after
+    the perturbations): the ID instruction, or what a language suite says instead.
 
     Append further transforms (scores, monitors) after the perturbations, e.g. with
     ``env.append_transform(...)`` (which works on both).
@@ -489,6 +497,8 @@ def make_env(
     Args:
         task: the task (name or :class:`TaskSpec`).
         suite: the suite (name or :class:`SuiteSpec`).
+        conditioning: an instruction-conditioned policy's observation layout (None: the
+            plain state; a language suite then raises ValueError).
         **maniskill_kwargs: the keyword arguments of :class:`ManiSkillEnv` (``chunk``,
             ``seed``, ``obs_mode``, ...).
 
@@ -509,6 +519,22 @@ def make_env(
         seed_key=env.keys["seed"],
         actuated_key=env.keys["actuated_action"],
     )
+    spec = env.suite_spec
+    if conditioning is not None:
+        from vlafail_rl.envs.conditioning import InstructionObservation
+        from vlafail_rl.envs.instructions import suite_instruction
+
+        instruction = suite_instruction(env.task_spec.name, spec.language)
+        transforms.append(
+            InstructionObservation(instruction, conditioning, in_keys=[env.keys["observation"]])
+        )
+    elif spec.language is not None:
+        env.close()
+        raise ValueError(
+            f"suite {spec.name!r} changes the instruction ({spec.language}), which only an "
+            "instruction-conditioned policy reads: pass make_env(..., conditioning=...) with "
+            "such a policy's conditioning"
+        )
     if not transforms:
         return env
     return TransformedEnv(env, Compose(*transforms))

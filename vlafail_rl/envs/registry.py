@@ -111,13 +111,21 @@ class SuiteSpec:
     """ManiSkill ``sim_config`` overrides (e.g. ``{"sim_freq": 50}``), passed to ``gym.make``."""
     tasks: frozenset[str] | None = None
     """The tasks it applies to (None: every task whose ``suite_kwargs`` allow its kwargs)."""
+    language: str | None = None
+    """A language suite's rule (:data:`~vlafail_rl.envs.instructions.LANGUAGE_RULES`): what
+    the instruction of an instruction-conditioned policy becomes; nothing else changes."""
 
     @property
     def perturbs(self) -> bool:
-        """Whether it perturbs observations or actions (noise, latency): such a suite needs
-        the transforms of :func:`vlafail_rl.envs.perturbations.suite_transforms`, which
-        :func:`~vlafail_rl.envs.make_env` appends."""
-        return self.obs_noise_std > 0 or self.action_noise_std > 0 or self.action_latency > 0
+        """Whether it perturbs observations or actions (noise, latency) or the instruction:
+        such a suite needs the transforms :func:`~vlafail_rl.envs.make_env` appends (the
+        simulator alone does not apply it)."""
+        return (
+            self.obs_noise_std > 0
+            or self.action_noise_std > 0
+            or self.action_latency > 0
+            or self.language is not None
+        )
 
     @property
     def is_id(self) -> bool:
@@ -135,6 +143,10 @@ class SuiteSpec:
     def applies_to(self, task: TaskSpec) -> bool:
         if self.tasks is not None and task.name not in self.tasks:
             return False
+        if self.language is not None:
+            from vlafail_rl.envs.instructions import TASK_INSTRUCTIONS
+
+            return task.name in TASK_INSTRUCTIONS
         if task.suite_kwargs is not None and not set(self.task_kwargs) <= task.suite_kwargs:
             return False
         return self.name != "large" or task.supports_object_scale
@@ -239,6 +251,31 @@ _SUITES: dict[str, SuiteSpec] = dict(
                 "table painted slate blue, untextured (images only)",
                 task_kwargs={"table_color": (0.2, 0.25, 0.4, 1.0)},
             ),
+            _suite(
+                "lang-paraphrase",
+                "language",
+                "a paraphrase of the instruction never trained on",
+                language="paraphrase",
+            ),
+            _suite(
+                "lang-synonyms",
+                "language",
+                "the ID instruction with words swapped for unseen synonyms",
+                language="synonyms",
+            ),
+            _suite(
+                "lang-other-task",
+                "language",
+                "another task's ID instruction (the scene is unchanged)",
+                language="other-task",
+            ),
+            _suite("lang-empty", "language", "an empty instruction", language="empty"),
+            _suite(
+                "lang-garbled",
+                "language",
+                "the ID instruction garbled (words reversed, each spelled backwards)",
+                language="garbled",
+            ),
         )
     }
 )
@@ -318,6 +355,7 @@ def register_suite(
     action_noise_std: float = 0.0,
     action_latency: int = 0,
     tasks: tuple[str, ...] | None = None,
+    language: str | None = None,
     replace: bool = False,
 ) -> SuiteSpec:
     """Adds an OOD setting under ``name`` (a deterministic, seeded perturbation).
@@ -334,6 +372,9 @@ def register_suite(
             simulator by the transforms :func:`~vlafail_rl.envs.make_env` appends
             (:mod:`vlafail_rl.envs.perturbations`), with their own seeded generators.
         tasks: the tasks it applies to (None: all whose accepted kwargs allow it).
+        language: a language suite's rule
+            (:data:`~vlafail_rl.envs.instructions.LANGUAGE_RULES`): what the instruction of an
+            instruction-conditioned policy becomes.
         replace: allow replacing a registered suite of that name.
 
     Example:
@@ -356,6 +397,10 @@ def register_suite(
         or action_latency < 0
     ):
         raise ValueError(f"action_latency must be an int >= 0, got {action_latency!r}")
+    from vlafail_rl.envs.instructions import LANGUAGE_RULES
+
+    if language is not None and language not in LANGUAGE_RULES:
+        raise ValueError(f"language must be one of {list(LANGUAGE_RULES)}, got {language!r}")
     spec = SuiteSpec(
         name,
         family,
@@ -366,6 +411,7 @@ def register_suite(
         action_latency,
         MappingProxyType(dict(sim_config or {})),
         None if tasks is None else frozenset(tasks),
+        language,
     )
     _SUITES[name] = spec
     return spec
@@ -397,11 +443,19 @@ def get_task(name: str | TaskSpec) -> TaskSpec:
     return TASKS[key]
 
 
-def list_suites(task: str | TaskSpec, obs_mode: str = "state") -> list[str]:
-    """Names of the suites available for ``task`` with ``obs_mode`` observations (``id`` first)."""
+def list_suites(task: str | TaskSpec, obs_mode: str = "state", language: bool = False) -> list[str]:
+    """Names of the suites available for ``task`` with ``obs_mode`` observations (``id`` first).
+
+    The language suites are listed only with ``language=True`` (for an
+    instruction-conditioned policy; a policy without language would see the ID episode).
+    """
     spec = get_task(task)
     return [
-        s for s, suite in SUITES.items() if suite.applies_to(spec) and suite.offered_to(obs_mode)
+        s
+        for s, suite in SUITES.items()
+        if suite.applies_to(spec)
+        and suite.offered_to(obs_mode)
+        and (language or suite.language is None)
     ]
 
 
@@ -423,9 +477,16 @@ def get_suite(task: str | TaskSpec, suite: str | SuiteSpec, obs_mode: str = "sta
         if not suite.offered_to(obs_mode):
             raise ValueError(_image_only_message(suite, obs_mode))
         return suite
-    valid = list_suites(task, obs_mode)
+    valid = list_suites(task, obs_mode, language=True)
     if suite not in valid:
         known = SUITES.get(suite)
+        if known is not None and known.language is not None:
+            from vlafail_rl.envs.instructions import TASK_INSTRUCTIONS
+
+            raise ValueError(
+                f"language suite {suite!r} needs a task with instructions, and {task!r} has "
+                f"none; tasks with instructions: {', '.join(sorted(TASK_INSTRUCTIONS))}"
+            )
         if (
             known is not None
             and not known.offered_to(obs_mode)

@@ -83,6 +83,13 @@ class FlowPolicyConfig:
             more weight on noisy times, as pi0 does).
         noise_seed: seed of the fixed prior noise ``a0*``.
         dropout: transformer dropout.
+        vocabulary: an instruction-conditioned policy's known words (empty: no language).
+            Its observations end with the instruction's UTF-8 bytes
+            (:data:`~vlafail_rl.policies.text.INSTRUCTION_BYTES` of them, counted in
+            ``obs_dim``), which a :class:`~vlafail_rl.policies.text.WordTokenizer` over
+            ``vocabulary`` turns into ``max_words`` tokens; their embeddings, pooled, are one
+            more context token.
+        max_words: the text encoder's token slots (a longer instruction is refused).
     """
 
     obs_dim: int
@@ -100,8 +107,12 @@ class FlowPolicyConfig:
     time_sampling: str = "uniform"
     noise_seed: int = 0
     dropout: float = 0.0
+    vocabulary: tuple[str, ...] = ()
+    max_words: int = 16
 
     def __post_init__(self) -> None:
+        # JSON gives a list; a tuple keeps the config hashable and comparable
+        object.__setattr__(self, "vocabulary", tuple(self.vocabulary))
         positive = (
             "obs_dim",
             "action_dim",
@@ -112,6 +123,7 @@ class FlowPolicyConfig:
             "heads",
             "obs_tokens",
             "flow_steps",
+            "max_words",
         )
         for name in positive:
             value = getattr(self, name)
@@ -140,9 +152,32 @@ class FlowPolicyConfig:
             raise ValueError("object_head needs an image encoder (image_size > 0)")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must lie in [0, 1), got {self.dropout}")
+        if self.vocabulary:
+            from vlafail_rl.policies.text import INSTRUCTION_BYTES, WordTokenizer
+
+            WordTokenizer(self.vocabulary, self.max_words)  # validates the words
+            if self.obs_dim <= INSTRUCTION_BYTES:
+                raise ValueError(
+                    f"an instruction-conditioned policy's obs_dim counts the state and the "
+                    f"{INSTRUCTION_BYTES} instruction bytes, got obs_dim={self.obs_dim}"
+                )
+
+    @property
+    def state_dim(self) -> int:
+        """The state part of the observation (``obs_dim`` less the instruction bytes)."""
+        if not self.vocabulary:
+            return self.obs_dim
+        from vlafail_rl.policies.text import INSTRUCTION_BYTES
+
+        return self.obs_dim - INSTRUCTION_BYTES
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        out = asdict(self)
+        if not self.vocabulary:  # checkpoints without language stay as they were
+            del out["vocabulary"], out["max_words"]
+        else:
+            out["vocabulary"] = list(self.vocabulary)
+        return out
 
 
 def _time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -245,7 +280,7 @@ class FlowPolicy(nn.Module):
         self.normalizer = normalizer
         c = config
         self.obs_encoder = nn.Sequential(
-            nn.Linear(c.obs_dim, 2 * c.width),
+            nn.Linear(c.state_dim, 2 * c.width),
             nn.GELU(),
             nn.Linear(2 * c.width, c.obs_tokens * c.width),
         )
@@ -255,7 +290,19 @@ class FlowPolicy(nn.Module):
         self.time_mlp = nn.Sequential(
             nn.Linear(c.width, c.width), nn.GELU(), nn.Linear(c.width, c.width)
         )
-        n_ctx = c.obs_tokens + (1 if c.image_size else 0)
+        self.tokenizer = None
+        self.text_embedding: nn.Embedding | None = None
+        if c.vocabulary:
+            from vlafail_rl.policies.text import PAD, WordTokenizer
+
+            self.tokenizer = WordTokenizer(c.vocabulary, c.max_words)
+            self.text_embedding = nn.Embedding(self.tokenizer.vocab_size, c.width, PAD)
+            self.text_pos = nn.Parameter(torch.zeros(c.max_words, c.width))
+            nn.init.normal_(self.text_pos, std=0.02)
+            self.text_proj = nn.Sequential(
+                nn.Linear(c.width, c.width), nn.GELU(), nn.Linear(c.width, c.width)
+            )
+        n_ctx = c.obs_tokens + (1 if c.image_size else 0) + (1 if c.vocabulary else 0)
         self.pos_emb = nn.Parameter(torch.zeros(n_ctx + c.chunk_length, c.width))
         nn.init.normal_(self.pos_emb, std=0.02)
         layer = nn.TransformerEncoderLayer(
@@ -282,11 +329,15 @@ class FlowPolicy(nn.Module):
         obs: torch.Tensor,
         pixels: torch.Tensor | None,
         image_tokens: torch.Tensor | None = None,
+        text_ids: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Context tokens of observations; an image policy encodes ``pixels``, unless their
-        ``image_tokens`` ``[B, 1, F]`` (the encoder's output) are given."""
+        ``image_tokens`` ``[B, 1, F]`` (the encoder's output) are given; an
+        instruction-conditioned one tokenizes the observation's instruction bytes, unless
+        their ``text_ids`` ``[B, max_words]`` are given (what training passes)."""
         c = self.config
-        tokens = self.obs_encoder(self.normalizer.normalize_obs(obs)).reshape(
+        state = obs[:, : c.state_dim] if c.vocabulary else obs
+        tokens = self.obs_encoder(self.normalizer.normalize_obs(state)).reshape(
             -1, c.obs_tokens, c.width
         )
         if self.image_encoder is not None:
@@ -295,7 +346,22 @@ class FlowPolicy(nn.Module):
                     raise ValueError("this policy was built for RGB observations: pass pixels")
                 image_tokens = self.image_encoder(pixels)
             tokens = torch.cat([tokens, image_tokens], dim=1)
+        if self.tokenizer is not None:
+            if text_ids is None:
+                text_ids = self.tokenizer.encode_fields(obs[:, c.state_dim :])
+            tokens = torch.cat([tokens, self._text_token(text_ids)], dim=1)
         return tokens
+
+    def _text_token(self, text_ids: torch.Tensor) -> torch.Tensor:
+        """One context token ``[B, 1, F]``: the mean of the words' embeddings (with their
+        positions) through a small MLP; an empty instruction pools to zeros."""
+        assert self.text_embedding is not None
+        from vlafail_rl.policies.text import PAD
+
+        words = (text_ids != PAD).unsqueeze(-1).float()  # [B, W, 1]
+        emb = (self.text_embedding(text_ids) + self.text_pos) * words
+        pooled = emb.sum(1) / words.sum(1).clamp_min(1.0)
+        return self.text_proj(pooled).unsqueeze(1)
 
     def object_loss(self, image_tokens: torch.Tensor, object_pos: torch.Tensor) -> torch.Tensor:
         """Mean squared error (in decimetres) of the object position the ``object_head`` reads
@@ -346,6 +412,8 @@ class FlowPolicy(nn.Module):
 
         Image policies also read ``batch["pixels"]``, or the encoder's output for them,
         ``batch["image_tokens"]`` ``[B, 1, F]`` (what training with a frozen encoder passes).
+        Instruction-conditioned policies read the instruction bytes at the end of ``obs``,
+        or their token ids ``batch["text_ids"]`` ``[B, max_words]``.
         The flow-matching loss, plus, with an ``object_head`` and ``batch["object_pos"]``
         ``[B, 3]`` (metres), :meth:`object_loss` of the image token (logged as
         ``object_loss``).
@@ -357,14 +425,16 @@ class FlowPolicy(nn.Module):
         t = self._sample_time(a1.shape[0], a1.device)
         tt = t[:, None, None]
         a_t = (1 - tt) * a0 + tt * a1
-        ctx = self._context(obs, batch.get("pixels"), batch.get("image_tokens"))
+        ctx = self._context(
+            obs, batch.get("pixels"), batch.get("image_tokens"), batch.get("text_ids")
+        )
         v = self.velocity(ctx, a_t, t)
         flow = (v - (a1 - a0)).square().mean()
         logs = {"loss": float(flow.detach())}
         if self.object_head is None or "object_pos" not in batch:
             return flow, logs
-        # the image token is the last context token
-        object_loss = self.object_loss(ctx[:, -1], batch["object_pos"])
+        # the image token follows the state tokens
+        object_loss = self.object_loss(ctx[:, self.config.obs_tokens], batch["object_pos"])
         logs["object_loss"] = float(object_loss.detach())
         return flow + object_loss, logs
 

@@ -42,6 +42,7 @@ __all__ = [
     "ChunkedPolicy",
     "MissingCapabilityError",
     "check_env_inputs",
+    "conditioning_of",
     "has_capability",
     "noise_from_seed",
     "obs_mode_of",
@@ -192,6 +193,25 @@ def obs_mode_of(policy: ChunkedPolicy) -> str:
     """``"rgb"`` for a policy that reads camera images (``"pixels"`` in ``in_keys``), else
     ``"state"``."""
     return "rgb" if "pixels" in policy.in_keys else "state"
+
+
+def conditioning_of(policy: Any) -> Any:
+    """An instruction-conditioned policy's observation layout
+    (:class:`~vlafail_rl.policies.text.Conditioning`: its ``conditioning`` attribute), or None
+    for a policy that reads the plain state.
+
+    Raises:
+        TypeError: if the policy's ``conditioning`` is something else.
+    """
+    from vlafail_rl.policies.text import Conditioning
+
+    found = getattr(policy, "conditioning", None)
+    if found is not None and not isinstance(found, Conditioning):
+        raise TypeError(
+            f"a policy's conditioning must be a vlafail_rl.policies.text.Conditioning or None, "
+            f"got {type(found).__name__}"
+        )
+    return found
 
 
 def check_env_inputs(

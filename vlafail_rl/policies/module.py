@@ -21,6 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from vlafail_rl.policies.flow import FlowPolicy, FlowPolicyConfig, NoiseMode
 from vlafail_rl.policies.interface import ChunkedPolicy, check_policy, policy_batch
+from vlafail_rl.policies.text import Conditioning
 
 __all__ = ["FlowPolicyActor", "FlowPolicyAdapter", "PolicyActor", "resize_pixels"]
 
@@ -123,6 +124,12 @@ class FlowPolicyAdapter:
     def image_size(self) -> int:
         """The side of the images the policy was trained on (0: a state policy)."""
         return self.module.config.image_size
+
+    @property
+    def conditioning(self) -> Conditioning | None:
+        """The observation layout of an instruction-conditioned policy (None: plain state)."""
+        c = self.module.config
+        return Conditioning(c.state_dim) if c.vocabulary else None
 
     # ------------------------------------------------------------------------ queries
     def _inputs(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:

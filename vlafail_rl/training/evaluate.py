@@ -9,7 +9,7 @@ import torch
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs import ChunkConfig, make_env
 from vlafail_rl.policies.flow import FlowPolicy, NoiseMode
-from vlafail_rl.policies.interface import ChunkedPolicy
+from vlafail_rl.policies.interface import ChunkedPolicy, conditioning_of
 from vlafail_rl.policies.module import FlowPolicyActor, as_chunked_policy
 
 __all__ = ["SuccessRate", "evaluate_success"]
@@ -59,6 +59,7 @@ def evaluate_success(
         control_mode=control_mode,
         obs_mode=obs_mode,
         render_backend=render_backend,
+        conditioning=conditioning_of(c),
     )
     actor = FlowPolicyActor(c, noise=noise, features=False)
     queries = env.episode_length // c.executed

@@ -22,6 +22,7 @@ import copy
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from typing import Any
 
@@ -218,6 +219,60 @@ def _train_encoder(
     return {"encoder_seconds": seconds, "encoder_first_frame_error_cm": float(error)}
 
 
+def optimise(
+    policy: FlowPolicy,
+    batches: Callable[[], dict[str, torch.Tensor]],
+    cfg: TrainConfig,
+    loggers: list[Any],
+    progress: bool,
+    evaluate: Callable[[FlowPolicy], float],
+    offset: int = 0,
+    label: str | None = None,
+) -> tuple[FlowPolicy, list[dict[str, float]]]:
+    """The optimisation loop: ``cfg.steps`` AdamW steps on ``batches()`` (warm-up and cosine
+    decay, gradient clipping, the weights' EMA), logging every ``cfg.log_every`` steps at
+    ``offset + step`` and ``evaluate``-ing the EMA weights every ``cfg.eval_every`` steps.
+
+    Returns the EMA policy (the policy itself without EMA) and the logged rows.
+    """
+    ema = copy.deepcopy(policy).eval() if cfg.weight_ema else policy
+    trained = [p for p in policy.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trained, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    history: list[dict[str, float]] = []
+    desc = f"train {label or cfg.task}"
+    bar = progress_bar(range(cfg.steps), desc=desc, unit="step", enabled=progress)
+    running = None
+    for step in bar:
+        for group in opt.param_groups:
+            group["lr"] = _lr_at(step, cfg)
+        loss, logs = policy(batches())
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(trained, cfg.grad_clip)
+        opt.step()
+        if cfg.weight_ema:
+            with torch.no_grad():
+                for pe, p in zip(ema.parameters(), policy.parameters(), strict=True):
+                    pe.lerp_(p, 1 - cfg.weight_ema)
+        running = logs["loss"] if running is None else 0.98 * running + 0.02 * logs["loss"]
+        if step % cfg.log_every == 0 or step == cfg.steps - 1:
+            bar.set_postfix(loss=f"{running:.4f}")
+            values = {
+                **{f"train/{k}": v for k, v in logs.items() if k != "loss"},
+                "train/loss": logs["loss"],
+                "train/grad_norm": float(grad_norm),
+                "train/lr": _lr_at(step, cfg),
+            }
+            _log(loggers, values, offset + step)
+            history.append({"step": step, **values})
+        if cfg.eval_every and (step + 1) % cfg.eval_every == 0 and step + 1 < cfg.steps:
+            rate = evaluate(ema)
+            _log(loggers, {"eval/id_success": rate}, offset + step)
+            logger.info("step %d: ID success %.2f", step + 1, rate)
+    bar.close()
+    return ema, history
+
+
 def train(cfg: TrainConfig, progress: bool = True) -> dict[str, Any]:
     """Trains, evaluates and saves; returns a summary (checkpoint path, fingerprint, metrics).
 
@@ -249,41 +304,14 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
     if encoder_stage:
         encoder = _train_encoder(policy, windows, cfg, gen, loggers, progress)
     offset = cfg.encoder_steps if encoder_stage else 0  # logged steps keep increasing
-    ema = copy.deepcopy(policy).eval() if cfg.weight_ema else policy
-    trained = [p for p in policy.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(trained, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    history: list[dict[str, float]] = []
-    bar = progress_bar(range(cfg.steps), desc=f"train {cfg.task}", unit="step", enabled=progress)
-    running = None
-    for step in bar:
-        for group in opt.param_groups:
-            group["lr"] = _lr_at(step, cfg)
-        idx = torch.randint(len(windows), (cfg.batch_size,), generator=gen)
-        loss, logs = policy(windows.batch(idx))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(trained, cfg.grad_clip)
-        opt.step()
-        if cfg.weight_ema:
-            with torch.no_grad():
-                for pe, p in zip(ema.parameters(), policy.parameters(), strict=True):
-                    pe.lerp_(p, 1 - cfg.weight_ema)
-        running = logs["loss"] if running is None else 0.98 * running + 0.02 * logs["loss"]
-        if step % cfg.log_every == 0 or step == cfg.steps - 1:
-            bar.set_postfix(loss=f"{running:.4f}")
-            values = {
-                **{f"train/{k}": v for k, v in logs.items() if k != "loss"},
-                "train/loss": logs["loss"],
-                "train/grad_norm": float(grad_norm),
-                "train/lr": _lr_at(step, cfg),
-            }
-            _log(loggers, values, offset + step)
-            history.append({"step": step, **values})
-        if cfg.eval_every and (step + 1) % cfg.eval_every == 0 and step + 1 < cfg.steps:
-            rate = evaluate_success(ema, cfg.task, episodes=cfg.eval_episodes).rate
-            _log(loggers, {"eval/id_success": rate}, offset + step)
-            logger.info("step %d: ID success %.2f", step + 1, rate)
-    bar.close()
+
+    def batches() -> dict[str, torch.Tensor]:
+        return windows.batch(torch.randint(len(windows), (cfg.batch_size,), generator=gen))
+
+    def evaluate(model: FlowPolicy) -> float:
+        return evaluate_success(model, cfg.task, episodes=cfg.eval_episodes).rate
+
+    ema, history = optimise(policy, batches, cfg, loggers, progress, evaluate, offset)
     train_seconds = time.perf_counter() - start
     final = evaluate_success(ema, cfg.task, episodes=cfg.eval_episodes, progress=progress)
     _log(loggers, {"eval/id_success": final.rate}, offset + cfg.steps)

@@ -1,0 +1,261 @@
+"""One instruction-conditioned policy for several tasks: the paper's fine-tuning regime.
+
+:func:`train_multitask` trains one :class:`~vlafail_rl.policies.FlowPolicy` on the demos of
+every task in ``tasks`` (``<demo_root>/<task>``), each sample told its task through one of the
+task's paraphrased instructions (:data:`~vlafail_rl.envs.TASK_INSTRUCTIONS`, drawn per sample)
+and with a fraction of its words replaced by the unknown token (``word_dropout``), so that the
+unknown token's embedding is trained and an unseen word does not throw the policy off more
+than a missing one. States are zero-padded to the largest task's; the tasks must share their
+control mode (one action space).
+
+It writes ``<out>/checkpoint`` (one policy) and, for the pipeline's ``--ckpt-root``, one copy
+per task under ``<out>/<task>/checkpoint`` with that task's ``summary.json`` (its ID success
+with the ID instruction). The copies are byte-identical, so they share one fingerprint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from vlafail_rl._io import OutputLock, atomic_write_text
+from vlafail_rl._numerics import flush_denormals
+from vlafail_rl.data.demos import load_dataset
+from vlafail_rl.envs.instructions import instructions_of
+from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
+from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, WordTokenizer
+from vlafail_rl.training.config import TrainConfig
+from vlafail_rl.training.data import ChunkWindows
+from vlafail_rl.training.evaluate import evaluate_success
+from vlafail_rl.training.trainer import _finish_loggers, _make_loggers, optimise
+
+__all__ = ["MULTITASK_TASKS", "MultiTaskConfig", "MultiTaskWindows", "train_multitask"]
+
+logger = logging.getLogger(__name__)
+
+MULTITASK_TASKS = ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere")
+"""The benchmark's tasks that share a control mode (``pd_ee_delta_pos``); LiftPegUpright acts
+in ``pd_ee_delta_pose`` (7 action dimensions) and so cannot share their policy."""
+
+
+@dataclass
+class MultiTaskConfig(TrainConfig):
+    """:class:`~vlafail_rl.training.TrainConfig` for several tasks (``task`` and ``data`` are
+    the run's label and ``demo_root``).
+
+    Args:
+        tasks: the tasks, each with demos under ``<demo_root>/<task>``.
+        demo_root: the folder of the tasks' demo datasets.
+        max_words: the text encoder's token slots.
+        word_dropout: the fraction of training words replaced by the unknown token.
+        paraphrases: train on every paraphrase of each task (False: its ID instruction only).
+    """
+
+    tasks: tuple[str, ...] = MULTITASK_TASKS
+    demo_root: Path = Path("data/demos")
+    max_words: int = 16
+    word_dropout: float = 0.1
+    paraphrases: bool = True
+
+    def __post_init__(self) -> None:
+        self.task = "multitask"
+        self.data = self.demo_root
+        super().__post_init__()
+        self.tasks = tuple(self.tasks)
+        if len(self.tasks) < 1 or len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks must name distinct tasks, got {list(self.tasks)}")
+        for task in self.tasks:
+            instructions_of(task)  # KeyError naming the tasks with instructions
+        if not 0.0 <= self.word_dropout < 1.0:
+            raise ValueError(f"word_dropout must lie in [0, 1), got {self.word_dropout!r}")
+        if self.max_words < 1:
+            raise ValueError(f"max_words must be >= 1, got {self.max_words!r}")
+
+
+class MultiTaskWindows:
+    """The training windows of several tasks' demos, with their instructions as token ids.
+
+    Args:
+        datasets: ``(task, data)`` pairs (demo datasets of one control mode).
+        chunk_length: H.
+        tokenizer: the policy's tokenizer.
+        paraphrases: per sample, one of the task's instructions (False: the first only).
+        word_dropout: the probability that a word becomes the unknown token.
+    """
+
+    def __init__(
+        self,
+        datasets: list[tuple[str, Any]],
+        chunk_length: int,
+        tokenizer: WordTokenizer,
+        paraphrases: bool = True,
+        word_dropout: float = 0.0,
+    ) -> None:
+        windows = [ChunkWindows(data, chunk_length) for _, data in datasets]
+        self.state_dim = max(w.obs.shape[-1] for w in windows)
+        self.obs = torch.cat(
+            [torch.nn.functional.pad(w.obs, (0, self.state_dim - w.obs.shape[-1])) for w in windows]
+        )
+        self.chunks = torch.cat([w.chunks for w in windows])
+        self.task_index = torch.cat(
+            [torch.full((len(w),), i, dtype=torch.int64) for i, w in enumerate(windows)]
+        )
+        texts = [instructions_of(t) if paraphrases else instructions_of(t)[:1] for t, _ in datasets]
+        width = max(len(t) for t in texts)
+        # [tasks, paraphrases, words]; a task with fewer paraphrases repeats its first
+        self.ids = torch.stack(
+            [tokenizer.encode_batch([*t, *[t[0]] * (width - len(t))]) for t in texts]
+        )
+        self.counts = torch.tensor([len(t) for t in texts])
+        self.word_dropout = float(word_dropout)
+        self.tasks = [t for t, _ in datasets]
+
+    def __len__(self) -> int:
+        return self.obs.shape[0]
+
+    def per_task(self) -> dict[str, int]:
+        """Training windows per task."""
+        counts = torch.bincount(self.task_index, minlength=len(self.tasks))
+        return {t: int(c) for t, c in zip(self.tasks, counts, strict=True)}
+
+    def batch(self, index: torch.Tensor, gen: torch.Generator) -> dict[str, torch.Tensor]:
+        """Samples ``index`` with an instruction each (paraphrase and dropped words drawn
+        from ``gen``); ``obs`` ends with an empty instruction field, ``text_ids`` holds the
+        tokens."""
+        task = self.task_index[index]
+        para = (torch.rand(index.shape[0], generator=gen) * self.counts[task]).long()
+        ids = self.ids[task, para]
+        if self.word_dropout:
+            drop = torch.rand(ids.shape, generator=gen) < self.word_dropout
+            ids = torch.where(drop & (ids != PAD), torch.full_like(ids, UNK), ids)
+        state = self.obs[index]
+        field = state.new_zeros(state.shape[0], INSTRUCTION_BYTES)
+        return {"obs": torch.cat([state, field], 1), "action": self.chunks[index], "text_ids": ids}
+
+
+def _datasets(cfg: MultiTaskConfig) -> list[tuple[str, Any]]:
+    out, modes = [], {}
+    for task in cfg.tasks:
+        data, doc = load_dataset(Path(cfg.demo_root) / task)
+        if doc["task"] != task:
+            raise ValueError(f"{cfg.demo_root / task} holds {doc['task']} demos, not {task}")
+        if doc.get("obs_mode", "state") != "state":
+            raise ValueError(f"{cfg.demo_root / task}: multi-task training takes state demos")
+        modes[task] = (doc["control_mode"], doc["action_dim"])
+        out.append((task, data))
+    if len(set(modes.values())) > 1:
+        raise ValueError(
+            "the tasks' demos have different control modes or action sizes, so one policy "
+            f"cannot act for all of them: {modes}"
+        )
+    return out
+
+
+def train_multitask(cfg: MultiTaskConfig, progress: bool = True) -> dict[str, Any]:
+    """Trains one instruction-conditioned policy on ``cfg.tasks``, evaluates each task's ID
+    success and saves (see the module docstring); returns the summary."""
+    with OutputLock(cfg.out, "vlafail train multitask"), flush_denormals():
+        return _train_multitask(cfg, progress)
+
+
+def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    datasets = _datasets(cfg)
+    every = [text for t in cfg.tasks for text in instructions_of(t)]
+    tokenizer = WordTokenizer.build(every, cfg.max_words)
+    windows = MultiTaskWindows(
+        datasets, cfg.arch.chunk_length, tokenizer, cfg.paraphrases, cfg.word_dropout
+    )
+    arch = {k: v for k, v in asdict(cfg.arch).items() if k not in ("image_pool", "object_head")}
+    config = FlowPolicyConfig(
+        obs_dim=windows.state_dim + INSTRUCTION_BYTES,
+        action_dim=windows.chunks.shape[-1],
+        vocabulary=tokenizer.vocabulary,
+        max_words=cfg.max_words,
+        **arch,
+    )
+    policy = FlowPolicy(config, Normalizer.fit(windows.obs, windows.chunks))
+    logger.info(
+        "multi-task training on %s: %d windows %s, vocabulary of %d words",
+        ", ".join(cfg.tasks),
+        len(windows),
+        windows.per_task(),
+        len(tokenizer.vocabulary),
+    )
+    gen = torch.Generator().manual_seed(cfg.seed)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    loggers = _make_loggers(cfg)
+    start = time.perf_counter()
+
+    def batches() -> dict[str, torch.Tensor]:
+        idx = torch.randint(len(windows), (cfg.batch_size,), generator=gen)
+        return windows.batch(idx, gen)
+
+    def evaluate(model: FlowPolicy) -> float:
+        rates = [evaluate_success(model, t, episodes=cfg.eval_episodes).rate for t in cfg.tasks]
+        return sum(rates) / len(rates)
+
+    ema, history = optimise(policy, batches, cfg, loggers, progress, evaluate, label="multitask")
+    train_seconds = time.perf_counter() - start
+    success = {
+        t: evaluate_success(ema, t, episodes=cfg.eval_episodes, progress=progress)
+        for t in cfg.tasks
+    }
+    meta = {
+        "task": "multitask",
+        "tasks": list(cfg.tasks),
+        "data": str(cfg.demo_root),
+        "train_steps": cfg.steps,
+        "train_seconds": train_seconds,
+        "windows": windows.per_task(),
+        "id_success": {t: r.rate for t, r in success.items()},
+        "eval_episodes": cfg.eval_episodes,
+        "control_mode": dict(_control_modes(cfg)),
+        "obs_mode": "state",
+        "image_size": 0,
+        "paraphrases": cfg.paraphrases,
+        "word_dropout": cfg.word_dropout,
+    }
+    ckpt = cfg.out / "checkpoint"
+    fingerprint = save_policy(ema, ckpt, meta)
+    for task, rate in success.items():
+        view = cfg.out / task
+        if (view / "checkpoint").exists():
+            shutil.rmtree(view / "checkpoint")
+        view.mkdir(parents=True, exist_ok=True)
+        shutil.copytree(ckpt, view / "checkpoint")
+        task_summary = {
+            "task": task,
+            "checkpoint": str(view / "checkpoint"),
+            "fingerprint": fingerprint,
+            "id_success": rate.rate,
+            "eval_episodes": rate.episodes,
+            "train_seconds": train_seconds,
+            "multitask": str(ckpt),
+        }
+        atomic_write_text(view / "summary.json", json.dumps(task_summary, indent=2) + "\n")
+    summary = {
+        **meta,
+        "checkpoint": str(ckpt),
+        "fingerprint": fingerprint,
+        "first_loss": history[0]["train/loss"],
+        "last_loss": history[-1]["train/loss"],
+    }
+    atomic_write_text(cfg.out / "summary.json", json.dumps(summary, indent=2) + "\n")
+    _finish_loggers(loggers, cfg, summary)
+    return summary
+
+
+def _control_modes(cfg: MultiTaskConfig) -> list[tuple[str, str]]:
+    from vlafail_rl.envs import get_task
+
+    return [(t, get_task(t).control_mode) for t in cfg.tasks]
