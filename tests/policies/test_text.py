@@ -84,7 +84,7 @@ def test_conditioning_pads_the_state_and_appends_the_instruction():
     assert out.shape == (2, 5 + INSTRUCTION_BYTES)
     assert out[:, :5].tolist() == [[0, 1, 2, 0, 0], [3, 4, 5, 0, 0]]
     assert decode_bytes(out[1, 5:]) == "go"
-    with pytest.raises(ValueError, match="state of 6 dimensions is larger than .* state_dim"):
+    with pytest.raises(ValueError, match=r"state of 6 dimensions is larger than .* state_dim"):
         c.observation(torch.zeros(6), "go")
 
 
