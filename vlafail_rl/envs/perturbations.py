@@ -525,6 +525,13 @@ def make_env(
         from vlafail_rl.envs.instructions import suite_instruction
 
         instruction = suite_instruction(env.task_spec.name, spec.language)
+        d = env.observation_spec[env.keys["observation"]].shape[-1]
+        if d > conditioning.state_dim:
+            env.close()
+            raise ValueError(
+                f"{env.task_spec.name}'s state has {d} dimensions, more than the policy's "
+                f"state_dim ({conditioning.state_dim}): the policy was not trained on this task"
+            )
         transforms.append(
             InstructionObservation(instruction, conditioning, in_keys=[env.keys["observation"]])
         )

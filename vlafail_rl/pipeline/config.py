@@ -84,10 +84,16 @@ class LLMDSettings:
 
     lam: float = 1e-6
     """Ridge lambda added to every covariance diagonal."""
+    scope: Literal["all", "task"] = "all"
+    """For a multi-task, instruction-conditioned policy: fit on the demos of every task it
+    was trained on (``all``: one statistics file over the fine-tuning set, the paper's) or on
+    the run's task only (``task``: the per-task ablation). Single-task policies: unused."""
 
     def __post_init__(self) -> None:
         if not self.lam >= 0:
             raise ValueError(f"llmd.lam must be >= 0, got {self.lam!r}")
+        if self.scope not in ("all", "task"):
+            raise ValueError(f"llmd.scope must be 'all' or 'task', got {self.scope!r}")
 
 
 VMIN_RULE = "demos"

@@ -30,13 +30,19 @@ from vlafail_rl._numerics import flush_denormals
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.envs.instructions import instructions_of
 from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
-from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, WordTokenizer
+from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, WordTokenizer
 from vlafail_rl.training.config import TrainConfig
 from vlafail_rl.training.data import ChunkWindows
 from vlafail_rl.training.evaluate import evaluate_success
 from vlafail_rl.training.trainer import _finish_loggers, _make_loggers, optimise
 
-__all__ = ["MULTITASK_TASKS", "MultiTaskConfig", "MultiTaskWindows", "train_multitask"]
+__all__ = [
+    "MULTITASK_TASKS",
+    "MultiTaskConfig",
+    "MultiTaskWindows",
+    "conditioned_demo_obs",
+    "train_multitask",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -259,3 +265,16 @@ def _control_modes(cfg: MultiTaskConfig) -> list[tuple[str, str]]:
     from vlafail_rl.envs import get_task
 
     return [(t, get_task(t).control_mode) for t in cfg.tasks]
+
+
+def conditioned_demo_obs(task: str, obs: torch.Tensor, conditioning: Conditioning) -> torch.Tensor:
+    """A task's demo observations ``[N, O]`` as an instruction-conditioned policy was trained
+    on them: padded to its ``state_dim``, frame ``i`` told the task's paraphrase
+    ``i mod P`` (every paraphrase equally often, deterministically); the LLMD fit's input.
+    """
+    texts = instructions_of(task)
+    rows = [conditioning.observation(obs[p :: len(texts)], text) for p, text in enumerate(texts)]
+    out = torch.empty(obs.shape[0], conditioning.obs_dim, dtype=obs.dtype)
+    for p, part in enumerate(rows):
+        out[p :: len(texts)] = part
+    return out

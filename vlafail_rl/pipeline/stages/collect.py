@@ -15,10 +15,24 @@ from vlafail_rl.pipeline.stages.results import AccVmin, Collection, LLMDFits, Th
 __all__ = ["_Rollouts", "_collect_stage", "_suites"]
 
 
-def _suites(cfg: PipelineConfig, task: str) -> list[str]:
+def _suites(cfg: PipelineConfig, task: str, language: bool = False) -> list[str]:
+    """The run's test suites: those it names, else every suite of the task (the language
+    suites too where the policy reads an instruction, ``language``)."""
     from vlafail_rl.envs import list_suites
 
-    return list(cfg.collect.suites) if cfg.collect.suites else list_suites(task, cfg.obs_mode)
+    if cfg.collect.suites:
+        return list(cfg.collect.suites)
+    return list_suites(task, cfg.obs_mode, language=language)
+
+
+def _reads_instructions(trained: Trained) -> bool:
+    """Whether the trained policy is instruction-conditioned (its env carries an
+    instruction, so the language suites apply)."""
+    from vlafail_rl.policies import load_chunked_policy
+    from vlafail_rl.policies.interface import conditioning_of
+
+    policy, _ = load_chunked_policy(trained.checkpoint)
+    return conditioning_of(policy) is not None
 
 
 @dataclass(frozen=True)
@@ -130,5 +144,5 @@ class _Rollouts:
                     executed,
                 )
             )
-            for suite in _suites(c, self.task)
+            for suite in _suites(c, self.task, _reads_instructions(self.trained))
         ]
