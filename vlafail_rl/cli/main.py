@@ -35,6 +35,10 @@ Command = (
     | Annotated[demos.Demos, tyro.conf.subcommand("demos", description=demos.Demos.__doc__)]
     | Annotated[suites.Suites, tyro.conf.subcommand("suites", description=suites.Suites.__doc__)]
     | Annotated[train.Train, tyro.conf.subcommand("train", description=train.Train.__doc__)]
+    | Annotated[
+        train.TrainMultitask,
+        tyro.conf.subcommand("train-multitask", description=train.TrainMultitask.__doc__),
+    ]
     | Annotated[train.FitLLMD, tyro.conf.subcommand("fit-llmd", description=train.FitLLMD.__doc__)]
     | Annotated[
         collect.Collect, tyro.conf.subcommand("collect", description=collect.Collect.__doc__)
@@ -59,6 +63,7 @@ _RUNNERS = {
     demos.Demos: demos.main,
     suites.Suites: suites.main,
     train.Train: train.main_train,
+    train.TrainMultitask: train.main_train_multitask,
     train.FitLLMD: train.main_fit,
     collect.Collect: collect.main_collect,
     collect.Calibrate: collect.main_calibrate,
@@ -75,6 +80,7 @@ COMMANDS = (
     "report",
     "demos",
     "train",
+    "train-multitask",
     "fit-llmd",
     "collect",
     "calibrate",

@@ -5,9 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlafail_rl.training.config import TrainConfig
+from vlafail_rl.training.config import MultiTaskConfig, TrainConfig
 
 Train = TrainConfig
+TrainMultitask = MultiTaskConfig
 
 
 def main_train(cmd: TrainConfig) -> None:
@@ -20,6 +21,20 @@ def main_train(cmd: TrainConfig) -> None:
         f"loss {summary['first_loss']:.3f} -> {summary['last_loss']:.3f}, ID success "
         f"{summary['id_success']:.0%} over {summary['eval_episodes']} rollouts\n"
         f"Checkpoint: {summary['checkpoint']} (fingerprint {summary['fingerprint']})"
+    )
+
+
+def main_train_multitask(cmd: MultiTaskConfig) -> None:
+    from vlafail_rl.training.multitask import train_multitask
+
+    summary = train_multitask(cmd)
+    rates = ", ".join(f"{t} {r:.0%}" for t, r in summary["id_success"].items())
+    print(
+        f"{len(summary['tasks'])} tasks: {summary['train_steps']} steps in "
+        f"{summary['train_seconds']:.0f} s, loss {summary['first_loss']:.3f} -> "
+        f"{summary['last_loss']:.3f}; ID success over {summary['eval_episodes']} rollouts "
+        f"each: {rates}\nCheckpoint: {summary['checkpoint']} (fingerprint "
+        f"{summary['fingerprint']}); per task: {cmd.out}/<task>/checkpoint"
     )
 
 

@@ -86,8 +86,8 @@ class LLMDSettings:
     """Ridge lambda added to every covariance diagonal."""
     scope: Literal["all", "task"] = "all"
     """For a multi-task, instruction-conditioned policy: fit on the demos of every task it
-    was trained on (``all``: one statistics file over the fine-tuning set, the paper's) or on
-    the run's task only (``task``: the per-task ablation). Single-task policies: unused."""
+    was trained on ("all": one statistics file over the fine-tuning set, the paper's) or on
+    the run's task only ("task": the per-task ablation). Single-task policies: unused."""
 
     def __post_init__(self) -> None:
         if not self.lam >= 0:

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-__all__ = ["PolicyArch", "TrainConfig"]
+__all__ = ["MULTITASK_TASKS", "MultiTaskConfig", "PolicyArch", "TrainConfig"]
 
 
 @dataclass
@@ -108,3 +108,42 @@ class TrainConfig:
                     f"--init-from {self.init_from} lies inside --out {self.out}, whose "
                     "checkpoint training replaces: choose another --out"
                 )
+
+
+MULTITASK_TASKS = ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere")
+"""The benchmark's tasks that share a control mode (``pd_ee_delta_pos``); LiftPegUpright acts
+in ``pd_ee_delta_pose`` (7 action dimensions) and so cannot share their policy."""
+
+
+@dataclass
+class MultiTaskConfig(TrainConfig):
+    """Train one instruction-conditioned policy on several tasks' demos (each told its task
+    by a paraphrased instruction); writes <out>/checkpoint and a copy per task for
+    --ckpt-root. (--task and --data are set from the run: "multitask" and --demo-root.)"""
+
+    tasks: tuple[str, ...] = MULTITASK_TASKS
+    """The tasks, each with demos under <demo-root>/<task> (one control mode)."""
+    demo_root: Path = Path("data/demos")
+    """The folder of the tasks' demo datasets."""
+    max_words: int = 16
+    """The text encoder's token slots (a longer instruction is refused)."""
+    word_dropout: float = 0.1
+    """The fraction of training words replaced by the unknown token."""
+    paraphrases: bool = True
+    """Train on every paraphrase of each task (False: its ID instruction only)."""
+
+    def __post_init__(self) -> None:
+        self.task = "multitask"
+        self.data = self.demo_root
+        super().__post_init__()
+        self.tasks = tuple(self.tasks)
+        if len(self.tasks) < 1 or len(set(self.tasks)) != len(self.tasks):
+            raise ValueError(f"tasks must name distinct tasks, got {list(self.tasks)}")
+        from vlafail_rl.envs.instructions import instructions_of
+
+        for task in self.tasks:
+            instructions_of(task)  # KeyError naming the tasks with instructions
+        if not 0.0 <= self.word_dropout < 1.0:
+            raise ValueError(f"word_dropout must lie in [0, 1), got {self.word_dropout!r}")
+        if self.max_words < 1:
+            raise ValueError(f"max_words must be >= 1, got {self.max_words!r}")

@@ -19,7 +19,7 @@ import json
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +31,7 @@ from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.envs.instructions import instructions_of
 from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, WordTokenizer
-from vlafail_rl.training.config import TrainConfig
+from vlafail_rl.training.config import MULTITASK_TASKS, MultiTaskConfig
 from vlafail_rl.training.data import ChunkWindows
 from vlafail_rl.training.evaluate import evaluate_success
 from vlafail_rl.training.trainer import _finish_loggers, _make_loggers, optimise
@@ -45,44 +45,6 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
-
-MULTITASK_TASKS = ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere")
-"""The benchmark's tasks that share a control mode (``pd_ee_delta_pos``); LiftPegUpright acts
-in ``pd_ee_delta_pose`` (7 action dimensions) and so cannot share their policy."""
-
-
-@dataclass
-class MultiTaskConfig(TrainConfig):
-    """:class:`~vlafail_rl.training.TrainConfig` for several tasks (``task`` and ``data`` are
-    the run's label and ``demo_root``).
-
-    Args:
-        tasks: the tasks, each with demos under ``<demo_root>/<task>``.
-        demo_root: the folder of the tasks' demo datasets.
-        max_words: the text encoder's token slots.
-        word_dropout: the fraction of training words replaced by the unknown token.
-        paraphrases: train on every paraphrase of each task (False: its ID instruction only).
-    """
-
-    tasks: tuple[str, ...] = MULTITASK_TASKS
-    demo_root: Path = Path("data/demos")
-    max_words: int = 16
-    word_dropout: float = 0.1
-    paraphrases: bool = True
-
-    def __post_init__(self) -> None:
-        self.task = "multitask"
-        self.data = self.demo_root
-        super().__post_init__()
-        self.tasks = tuple(self.tasks)
-        if len(self.tasks) < 1 or len(set(self.tasks)) != len(self.tasks):
-            raise ValueError(f"tasks must name distinct tasks, got {list(self.tasks)}")
-        for task in self.tasks:
-            instructions_of(task)  # KeyError naming the tasks with instructions
-        if not 0.0 <= self.word_dropout < 1.0:
-            raise ValueError(f"word_dropout must lie in [0, 1), got {self.word_dropout!r}")
-        if self.max_words < 1:
-            raise ValueError(f"max_words must be >= 1, got {self.max_words!r}")
 
 
 class MultiTaskWindows:
