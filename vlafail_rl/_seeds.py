@@ -13,7 +13,7 @@ except :func:`suite_seed`, which keeps its readable ``1000 * base + 100 + ...`` 
 | :func:`suite_seed` | the pipeline's base seed, a suite name | the pipeline's test collections |
 | :func:`baseline_episode_seed` | a baseline transform's seed, the episode's ManiSkill seed | ACE / STAC sampling, live and replayed |
 | :func:`unseeded_episode_seed` | an env index, its episode count | baselines on an env that writes no seed |
-| :func:`perturbation_seed` | the episode's ManiSkill seed | a suite's observation / action noise |
+| :func:`perturbation_seed` | the episode's ManiSkill seed | a suite's observation / action noise; pixel noise (``PIXEL_NOISE_SALT``) |
 | :class:`PipelineSeeds` | the pipeline's base seed | its calibration / test collections, replay sampling, LLMD's a0* |
 """  # noqa: E501
 
@@ -27,6 +27,7 @@ import numpy as np
 
 __all__ = [
     "PERTURBATION_SALT",
+    "PIXEL_NOISE_SALT",
     "PipelineSeeds",
     "baseline_episode_seed",
     "collection_episode_seed",
@@ -42,6 +43,8 @@ _COLLECTION_SALT = 7
 _BASELINE_SALT = 0xBA5E
 PERTURBATION_SALT = 0x5EED
 """XOR-ed with an episode's ManiSkill seed to seed a suite's noise in that episode."""
+PIXEL_NOISE_SALT = PERTURBATION_SALT ^ 0x9A1E
+"""The same for a suite's pixel noise (its own stream, apart from the observation noise's)."""
 
 
 def mix(*parts: int) -> int:

@@ -225,9 +225,9 @@ class ManiSkillEnv(EnvBase):
         if self.suite_spec.perturbs and not external_perturbations:
             s = self.suite_spec
             raise ValueError(
-                f"suite {s.name!r} perturbs observations or actions (obs_noise_std="
-                f"{s.obs_noise_std}, action_noise_std={s.action_noise_std}, action_latency="
-                f"{s.action_latency}), which ManiSkillEnv, the simulator only, does not apply: "
+                f"suite {s.name!r} perturbs observations or actions "
+                f"({s.perturbation_summary()}), which ManiSkillEnv, the simulator only, does "
+                "not apply: "
                 f"build the env with vlafail_rl.envs.make_env(task, {s.name!r}, ...), which "
                 "appends the suite's perturbation transforms"
             )

@@ -6,7 +6,9 @@ returns to a :class:`~vlafail_rl.envs.ManiSkillEnv`, which itself only simulates
 
 - :class:`ObservationNoise`: Gaussian noise on the observation, at reset and every step;
 - :class:`ActionNoise`: Gaussian noise on every executed action;
-- :class:`ActionLatency`: every executed action applied ``steps`` control steps late.
+- :class:`ActionLatency`: every executed action applied ``steps`` control steps late;
+- the photometric corruptions of the camera images (``pixel_noise_std``, ``blur_sigma``,
+  ``jpeg_quality``), in :mod:`vlafail_rl.envs.photometric`.
 
 The two actuation transforms act on the *executed* actions only: with chunk execution, one
 TorchRL step runs the chunk's first R actions, one control step each. They read ``action``
@@ -430,19 +432,24 @@ def suite_transforms(
     seed_key: NestedKey = "episode_seed",
     action_key: NestedKey = "action",
     actuated_key: NestedKey = "actuated_action",
+    pixels_key: NestedKey = "pixels",
 ) -> list[Transform]:
     """The perturbation transforms ``suite`` needs, in the order to append them (empty for
-    every suite but the sensing and actuation ones).
+    every suite but the sensing, actuation and photometric ones).
 
     Observation noise comes first (the transforms after it, scores included, see the noisy
-    observation); of the actuation transforms the inverse pass runs the last one first, so
-    latency is listed before noise: the noisy actions are delayed, as the suites define it.
+    observation), then the photometric corruptions of ``pixels`` in a camera's order (blur,
+    pixel noise, JPEG); of the actuation transforms the inverse pass runs the last one
+    first, so latency is listed before noise: the noisy actions are delayed, as the suites
+    define it.
 
     Args:
-        suite: the suite (its ``obs_noise_std``, ``action_noise_std``, ``action_latency``).
+        suite: the suite (its ``obs_noise_std``, ``action_noise_std``, ``action_latency``,
+            ``blur_sigma``, ``pixel_noise_std``, ``jpeg_quality``).
         chunk: the env's chunk execution (R executed actions per step); None for one action
             per step.
-        observation_key, seed_key, action_key, actuated_key: the env's entry names.
+        observation_key, seed_key, action_key, actuated_key, pixels_key: the env's entry
+            names.
 
     Example:
         >>> from vlafail_rl.envs import ChunkConfig, get_suite
@@ -455,6 +462,7 @@ def suite_transforms(
         out.append(
             ObservationNoise(suite.obs_noise_std, in_keys=[observation_key], seed_key=seed_key)
         )
+    out += _photometric_transforms(suite, pixels_key, seed_key)
     if suite.action_latency > 0:
         out.append(
             ActionLatency(
@@ -471,6 +479,22 @@ def suite_transforms(
                 seed_key=seed_key,
             )
         )
+    return out
+
+
+def _photometric_transforms(
+    suite: SuiteSpec, pixels_key: NestedKey, seed_key: NestedKey
+) -> list[Transform]:
+    """Blur, pixel noise and JPEG compression of ``pixels_key``, those ``suite`` sets."""
+    from vlafail_rl.envs.photometric import JpegCompression, PixelBlur, PixelNoise
+
+    out: list[Transform] = []
+    if suite.blur_sigma > 0:
+        out.append(PixelBlur(suite.blur_sigma, in_keys=[pixels_key]))
+    if suite.pixel_noise_std > 0:
+        out.append(PixelNoise(suite.pixel_noise_std, in_keys=[pixels_key], seed_key=seed_key))
+    if suite.jpeg_quality is not None:
+        out.append(JpegCompression(suite.jpeg_quality, in_keys=[pixels_key]))
     return out
 
 
@@ -508,6 +532,7 @@ def make_env(
         observation_key=env.keys["observation"],
         seed_key=env.keys["seed"],
         actuated_key=env.keys["actuated_action"],
+        pixels_key=env.keys["pixels"],
     )
     if not transforms:
         return env

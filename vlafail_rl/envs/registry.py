@@ -24,11 +24,20 @@ generators, which :func:`~vlafail_rl.envs.make_env` appends to the
 | ``camera-shift`` | camera | task camera moved by (0, 4, 3) cm (``obs_mode="rgb"`` only) |
 | ``camera-orbit`` | camera | task camera orbited 20 deg yaw, 10 deg up (``obs_mode="rgb"`` only) |
 | ``table-color`` | background | table painted slate blue, untextured (``obs_mode="rgb"`` only) |
+| ``robot-init-mild`` | robot-state | arm joints' initial qpos + N(0, 0.1 rad) noise |
+| ``robot-init`` | robot-state | arm joints' initial qpos + N(0, 0.2 rad) noise |
+| ``light-side`` | visual | key light from a low side angle (``obs_mode="rgb"`` only) |
+| ``light-warm`` | visual | orange-tinted lighting (``obs_mode="rgb"`` only) |
+| ``pixel-noise`` | photometric | Gaussian pixel noise, std 12 of 255 (``obs_mode="rgb"`` only) |
+| ``blur`` | photometric | Gaussian blur, sigma 2 pixels (``obs_mode="rgb"`` only) |
+| ``jpeg`` | photometric | JPEG compression at quality 15 (``obs_mode="rgb"`` only) |
 
-The visual, camera and background families (:data:`IMAGE_ONLY_FAMILIES`) change nothing a
-state observation contains, nor the physics, so their suites are offered only to
+The visual, camera, background and photometric families (:data:`IMAGE_ONLY_FAMILIES`) change
+nothing a state observation contains, nor the physics, so their suites are offered only to
 image-observation envs (``list_suites(task, obs_mode="rgb")``). A moved camera is one pose for
-every parallel env of a batch.
+every parallel env of a batch. The robot-state suites change the physical initial state: both
+state and image observations see them. The photometric suites are transforms on ``pixels``
+(:mod:`vlafail_rl.envs.photometric`), the others task options.
 
 Both tables are open: :func:`register_task` adds any registered ManiSkill3 task (e.g. your
 own ``@register_env`` class) and :func:`register_suite` any OOD setting (task keyword
@@ -49,6 +58,7 @@ __all__ = [
     "TASKS",
     "SuiteSpec",
     "TaskSpec",
+    "check_jpeg_quality",
     "get_suite",
     "get_task",
     "image_camera",
@@ -92,13 +102,17 @@ class TaskSpec:
         return self.episode_length
 
 
-IMAGE_ONLY_FAMILIES: frozenset[str] = frozenset({"visual", "camera", "background"})
+IMAGE_ONLY_FAMILIES: frozenset[str] = frozenset({"visual", "camera", "background", "photometric"})
 """Suite families only images see (no change to physics or state): need ``obs_mode="rgb"``."""
 
 
 @dataclass(frozen=True)
 class SuiteSpec:
-    """One named ID or OOD setting; ``task_kwargs`` go to the task class."""
+    """One named ID or OOD setting; ``task_kwargs`` go to the task class.
+
+    The noise, latency and photometric fields are applied by the transforms of
+    :func:`vlafail_rl.envs.perturbations.suite_transforms` (0 or None: off).
+    """
 
     name: str
     family: str
@@ -111,13 +125,39 @@ class SuiteSpec:
     """ManiSkill ``sim_config`` overrides (e.g. ``{"sim_freq": 50}``), passed to ``gym.make``."""
     tasks: frozenset[str] | None = None
     """The tasks it applies to (None: every task whose ``suite_kwargs`` allow its kwargs)."""
+    pixel_noise_std: float = 0.0
+    """Gaussian noise on the ``pixels`` (uint8 units, rounded and clipped to 0..255)."""
+    blur_sigma: float = 0.0
+    """Gaussian blur of the ``pixels``, standard deviation in pixels."""
+    jpeg_quality: int | None = None
+    """JPEG compression of the ``pixels`` at this quality (1..100; None: none)."""
 
     @property
     def perturbs(self) -> bool:
-        """Whether it perturbs observations or actions (noise, latency): such a suite needs
-        the transforms of :func:`vlafail_rl.envs.perturbations.suite_transforms`, which
-        :func:`~vlafail_rl.envs.make_env` appends."""
-        return self.obs_noise_std > 0 or self.action_noise_std > 0 or self.action_latency > 0
+        """Whether it perturbs observations or actions (noise, latency, photometric): such a
+        suite needs the transforms of :func:`vlafail_rl.envs.perturbations.suite_transforms`,
+        which :func:`~vlafail_rl.envs.make_env` appends."""
+        return (
+            self.obs_noise_std > 0
+            or self.action_noise_std > 0
+            or self.action_latency > 0
+            or self.pixel_noise_std > 0
+            or self.blur_sigma > 0
+            or self.jpeg_quality is not None
+        )
+
+    def perturbation_summary(self) -> str:
+        """Its non-zero perturbation fields, ``"name=value, ..."`` (for messages)."""
+        fields = (
+            "obs_noise_std",
+            "action_noise_std",
+            "action_latency",
+            "pixel_noise_std",
+            "blur_sigma",
+            "jpeg_quality",
+        )
+        values = {f: getattr(self, f) for f in fields}
+        return ", ".join(f"{f}={v}" for f, v in values.items() if v)
 
     @property
     def is_id(self) -> bool:
@@ -138,6 +178,14 @@ class SuiteSpec:
         if task.suite_kwargs is not None and not set(self.task_kwargs) <= task.suite_kwargs:
             return False
         return self.name != "large" or task.supports_object_scale
+
+
+def check_jpeg_quality(quality: int | None) -> None:
+    """Raises ValueError unless ``quality`` is None or an int in 1..100."""
+    if quality is None:
+        return
+    if isinstance(quality, bool) or not isinstance(quality, int) or not 1 <= quality <= 100:
+        raise ValueError(f"jpeg_quality must be an int in 1..100 (or None), got {quality!r}")
 
 
 def _spec(name: str, episode_length: int, mode: str, scale: bool = False) -> TaskSpec:
@@ -172,6 +220,13 @@ _TASKS: dict[str, TaskSpec] = dict(
 )
 TASKS: MappingProxyType[str, TaskSpec] = MappingProxyType(_TASKS)
 """The registered tasks by name (a read-only view; :func:`register_task` adds to it)."""
+
+
+LIGHT_SIDE_DIRECTION = (0.0, 1.0, -0.25)
+"""``light-side``'s key light: shining along +y, 14 degrees below the horizontal (ManiSkill's
+default key light shines along (1, 1, -1), 35 degrees below it)."""
+LIGHT_WARM_COLOR = (1.0, 0.65, 0.35)
+"""``light-warm``'s RGB factors on every light (orange, like a tungsten lamp)."""
 
 
 def _suite(name: str, family: str, description: str, **kw: Any) -> SuiteSpec:
@@ -239,6 +294,45 @@ _SUITES: dict[str, SuiteSpec] = dict(
                 "table painted slate blue, untextured (images only)",
                 task_kwargs={"table_color": (0.2, 0.25, 0.4, 1.0)},
             ),
+            _suite(
+                "robot-init-mild",
+                "robot-state",
+                "arm joints start with N(0, 0.1 rad) noise on their initial qpos",
+                task_kwargs={"robot_init_noise": 0.1},
+            ),
+            _suite(
+                "robot-init",
+                "robot-state",
+                "arm joints start with N(0, 0.2 rad) noise on their initial qpos",
+                task_kwargs={"robot_init_noise": 0.2},
+            ),
+            _suite(
+                "light-side",
+                "visual",
+                "key light from a low side angle (images only)",
+                task_kwargs={"light_direction": LIGHT_SIDE_DIRECTION},
+            ),
+            _suite(
+                "light-warm",
+                "visual",
+                "orange-tinted lighting (images only)",
+                task_kwargs={"light_color": LIGHT_WARM_COLOR},
+            ),
+            _suite(
+                "pixel-noise",
+                "photometric",
+                "Gaussian pixel noise, std 12 of 255 (images only)",
+                pixel_noise_std=12.0,
+            ),
+            _suite(
+                "blur", "photometric", "Gaussian blur, sigma 2 pixels (images only)", blur_sigma=2.0
+            ),
+            _suite(
+                "jpeg",
+                "photometric",
+                "JPEG compression at quality 15 (images only)",
+                jpeg_quality=15,
+            ),
         )
     }
 )
@@ -269,8 +363,9 @@ def register_task(
         supports_object_scale: whether the ``large`` suite applies.
         suite_kwargs: the task keyword arguments your class accepts, so that only suites
             passing those apply (the built-in physical suites pass ``layout_scale``,
-            ``mass_scale``, ``friction``, ``object_scale``, ``num_distractors``); the
-            actuation/sensing suites need none and always apply.
+            ``mass_scale``, ``friction``, ``object_scale``, ``num_distractors``,
+            ``robot_init_noise``); the actuation/sensing and photometric suites need none and
+            always apply.
         replace: allow replacing a registered task of that name.
 
     Example:
@@ -317,6 +412,9 @@ def register_suite(
     obs_noise_std: float = 0.0,
     action_noise_std: float = 0.0,
     action_latency: int = 0,
+    pixel_noise_std: float = 0.0,
+    blur_sigma: float = 0.0,
+    jpeg_quality: int | None = None,
     tasks: tuple[str, ...] | None = None,
     replace: bool = False,
 ) -> SuiteSpec:
@@ -324,15 +422,18 @@ def register_suite(
 
     Args:
         name: the suite's name (``--suite name``).
-        family: its failure family (``"layout"``, ``"object"``, ``"scene"``, ``"sensing"``,
-            ``"actuation"``, ``"visual"``, ``"camera"``, ``"background"`` or your own; those
-            in :data:`IMAGE_ONLY_FAMILIES` are offered to image observations only).
+        family: its failure family (``"layout"``, ``"object"``, ``"scene"``,
+            ``"robot-state"``, ``"sensing"``, ``"actuation"``, ``"visual"``, ``"camera"``,
+            ``"background"``, ``"photometric"`` or your own; those in
+            :data:`IMAGE_ONLY_FAMILIES` are offered to image observations only).
         description: one line for ``vlafail suites`` and the report.
         task_kwargs: keyword arguments of the task class (e.g. ``{"mass_scale": 2.0}``).
         sim_config: ManiSkill ``sim_config`` overrides for ``gym.make``.
         obs_noise_std, action_noise_std, action_latency: perturbations applied around the
             simulator by the transforms :func:`~vlafail_rl.envs.make_env` appends
             (:mod:`vlafail_rl.envs.perturbations`), with their own seeded generators.
+        pixel_noise_std, blur_sigma, jpeg_quality: photometric corruptions of the camera
+            images (:mod:`vlafail_rl.envs.photometric`; use an image-only family for them).
         tasks: the tasks it applies to (None: all whose accepted kwargs allow it).
         replace: allow replacing a registered suite of that name.
 
@@ -347,9 +448,15 @@ def register_suite(
         raise ValueError(f"a suite named {name!r} is registered already (pass replace=True)")
     if family == "id":
         raise ValueError("family 'id' is the training distribution's; choose an OOD family")
-    for label, value in (("obs_noise_std", obs_noise_std), ("action_noise_std", action_noise_std)):
+    for label, value in (
+        ("obs_noise_std", obs_noise_std),
+        ("action_noise_std", action_noise_std),
+        ("pixel_noise_std", pixel_noise_std),
+        ("blur_sigma", blur_sigma),
+    ):
         if not value >= 0:
             raise ValueError(f"{label} must be >= 0, got {value!r}")
+    check_jpeg_quality(jpeg_quality)
     if (
         isinstance(action_latency, bool)
         or not isinstance(action_latency, int)
@@ -366,6 +473,9 @@ def register_suite(
         action_latency,
         MappingProxyType(dict(sim_config or {})),
         None if tasks is None else frozenset(tasks),
+        float(pixel_noise_std),
+        float(blur_sigma),
+        jpeg_quality,
     )
     _SUITES[name] = spec
     return spec

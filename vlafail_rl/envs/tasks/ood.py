@@ -15,8 +15,14 @@ state observations or physics reads):
   the objects' collision shapes);
 - **scene**: ``num_distractors`` small free cubes placed around the manipulated object at
   every reset (they are physical, and absent from state observations);
+- **robot state** (``robot_init_noise > 0``): Gaussian noise of that standard deviation
+  (radians) added to the robot's seven arm joints after the task's own initial-qpos
+  randomisation (ManiSkill's ``robot_init_qpos_noise``, std 0.02), clipped to the joint limits
+  (the gripper stays open); the state observation (qpos, TCP pose) and images both see it;
 - **visual** (seen only by image observations): ``object_color`` (RGBA of the manipulated
-  objects) and ``light_scale`` (scene lighting intensity);
+  objects) and the lighting: ``light_scale`` (scene lighting intensity), ``light_direction``
+  (the direction the key light, the one casting shadows, shines in; ManiSkill's is
+  ``(1, 1, -1)``) and ``light_color`` (RGB factors on every light, ambient included);
 - **camera** (images only): ``camera_orbit_deg`` (yaw, pitch) orbits the task camera
   (``base_camera``) about its look-at point and ``camera_shift`` (dx, dy, dz) then translates
   it; both rewrite the task's default camera pose deterministically (see
@@ -118,9 +124,26 @@ def _check_length(name: str, value: Sequence[float] | None, n: int, what: str) -
         raise ValueError(f"{name} must be {what} ({n} values), got {value!r}")
 
 
+def _check_light(
+    direction: Sequence[float] | None, color: Sequence[float] | None
+) -> tuple[list[float] | None, list[float] | None]:
+    """The lighting options as float lists, checked (a direction must not be zero, colour
+    factors must be >= 0)."""
+    _check_length("light_direction", direction, 3, "(x, y, z)")
+    _check_length("light_color", color, 3, "RGB")
+    if direction is not None and not float(np.linalg.norm(np.asarray(direction, float))) > 0:
+        raise ValueError(f"light_direction must be a non-zero vector, got {direction!r}")
+    if color is not None and not all(float(c) >= 0 for c in color):
+        raise ValueError(f"light_color factors must be >= 0, got {color!r}")
+    return (
+        None if direction is None else [float(c) for c in direction],
+        None if color is None else [float(c) for c in color],
+    )
+
+
 class OODMixin:
-    """Adds the OOD perturbation families (layout, object, scene, visual, camera, background) to
-    a ManiSkill task."""
+    """Adds the OOD perturbation families (layout, object, scene, robot state, visual,
+    camera, background) to a ManiSkill task."""
 
     # (centre xy, half extents xy) of the in-distribution spawn rectangle of the primary actor
     ood_spawn: ClassVar[tuple[tuple[float, float], tuple[float, float]]] = ((0.0, 0.0), (0.1, 0.1))
@@ -129,6 +152,8 @@ class OODMixin:
     ood_ring_axes: ClassVar[tuple[int, ...]] = (0, 1)
     ood_free_axis_in_range: ClassVar[bool] = False
     supports_object_scale: ClassVar[bool] = False
+    # the number of leading robot joints ``robot_init_noise`` perturbs (the Panda's arm)
+    ood_arm_joints: ClassVar[int] = 7
     # the camera the camera options move (the one ManiSkillEnv reads as ``pixels``)
     ood_camera: ClassVar[str] = "base_camera"
     # its in-distribution view, (eye, look-at target, vertical field of view in radians);
@@ -147,6 +172,9 @@ class OODMixin:
         num_distractors: int = 0,
         object_color: tuple[float, float, float, float] | None = None,
         light_scale: float = 1.0,
+        light_direction: tuple[float, float, float] | None = None,
+        light_color: tuple[float, float, float] | None = None,
+        robot_init_noise: float = 0.0,
         camera_shift: tuple[float, float, float] | None = None,
         camera_orbit_deg: tuple[float, float] | None = None,
         table_color: tuple[float, float, float, float] | None = None,
@@ -167,6 +195,9 @@ class OODMixin:
             raise ValueError(f"num_distractors must be >= 0, got {num_distractors}")
         if not light_scale > 0:
             raise ValueError(f"light_scale must be > 0, got {light_scale}")
+        if not robot_init_noise >= 0:
+            raise ValueError(f"robot_init_noise must be >= 0 (radians), got {robot_init_noise!r}")
+        light_direction, light_color = _check_light(light_direction, light_color)
         _check_length("object_color", object_color, 4, "RGBA")
         _check_length("table_color", table_color, 4, "RGBA")
         _check_length("floor_color", floor_color, 4, "RGBA")
@@ -180,6 +211,9 @@ class OODMixin:
             "num_distractors": int(num_distractors),
             "object_color": None if object_color is None else [float(c) for c in object_color],
             "light_scale": float(light_scale),
+            "light_direction": light_direction,
+            "light_color": light_color,
+            "robot_init_noise": float(robot_init_noise),
             "camera_shift": None if camera_shift is None else [float(c) for c in camera_shift],
             "camera_orbit_deg": (
                 None if camera_orbit_deg is None else [float(c) for c in camera_orbit_deg]
@@ -292,25 +326,50 @@ class OODMixin:
         ]
 
     def _load_lighting(self, options: dict) -> None:
-        k = self.ood_options["light_scale"]
-        if k == 1.0:
+        """ManiSkill's default lighting (an ambient light, a key light along ``(1, 1, -1)``
+        that casts the shadows, a fill light from above), scaled by ``light_scale``, tinted
+        by ``light_color`` and with the key light along ``light_direction``; the task's own
+        lighting where all three are at their defaults."""
+        opts = self.ood_options
+        k, direction, color = opts["light_scale"], opts["light_direction"], opts["light_color"]
+        if k == 1.0 and direction is None and color is None:
             super()._load_lighting(options)
             return
-        self.scene.set_ambient_light([0.3 * k] * 3)
+        rgb = np.asarray(color or (1.0, 1.0, 1.0)) * k
+        self.scene.set_ambient_light((0.3 * rgb).tolist())
         self.scene.add_directional_light(
-            [1, 1, -1], [k] * 3, shadow=self.enable_shadow, shadow_scale=5, shadow_map_size=2048
+            direction or [1, 1, -1],
+            rgb.tolist(),
+            shadow=self.enable_shadow,
+            shadow_scale=5,
+            shadow_map_size=2048,
         )
-        self.scene.add_directional_light([0, 0, -1], [k] * 3)
+        self.scene.add_directional_light([0, 0, -1], rgb.tolist())
 
     # ------------------------------------------------------------------------ episode init
     def _ood_after_init(self, env_idx: torch.Tensor) -> None:
-        """Applies the layout shift and places distractors (after the task's own init)."""
+        """Applies the layout shift, places distractors and perturbs the robot's initial
+        joints (after the task's own init, in that order: each draws from the seeded torch
+        RNG only when its option is on, so the others draw what they drew without it)."""
         with torch.device(self.device):
             b = len(env_idx)
             if self.ood_options["layout_scale"] > 1.0:
                 self._shift_layout(env_idx, b)
             if self.distractors:
                 self._place_distractors(env_idx, b)
+            if self.ood_options["robot_init_noise"] > 0:
+                self._perturb_robot_init(env_idx, b)
+
+    def _perturb_robot_init(self, env_idx: torch.Tensor, b: int) -> None:
+        """Adds ``robot_init_noise`` Gaussian noise to the first ``ood_arm_joints`` joints of
+        the initial qpos the task set, clipped to the joint limits, at rest (zero velocity)."""
+        robot = self.agent.robot
+        qpos = robot.get_qpos()[env_idx].clone()
+        n = min(self.ood_arm_joints, qpos.shape[-1])
+        qpos[:, :n] += self.ood_options["robot_init_noise"] * torch.randn(b, n)
+        limits = robot.get_qlimits()[env_idx]  # [b, dof, 2]
+        qpos = torch.minimum(torch.maximum(qpos, limits[..., 0]), limits[..., 1])
+        self.agent.reset(qpos)
 
     def _shift_layout(self, env_idx: torch.Tensor, b: int) -> None:
         centre = torch.tensor(self.ood_spawn[0])
