@@ -319,3 +319,17 @@ def test_jpeg_error_grows_as_quality_drops():
     img = img.round().to(torch.uint8).unsqueeze(0)
     errors = [mean_abs_diff(JpegCompression(q)._apply_transform(img), img) for q in (95, 50, 10)]
     assert errors[0] < errors[1] < errors[2]
+
+
+def test_vlafail_suites_lists_the_new_suites_with_their_families():
+    from vlafail_rl.cli.suites import Suites
+
+    lines = Suites(task="PushCube").run().splitlines()
+    rows = {line.split()[0]: line.split()[1] for line in lines[1:]}
+    for suite in (*ROBOT_SUITES, *IMAGE_SUITES):
+        assert rows[suite] == SUITES[suite].family
+    # one column layout for every row, the longest name included
+    starts = {
+        line.index(SUITES[name].description) for name, line in zip(rows, lines[1:], strict=True)
+    }
+    assert len(starts) == 1

@@ -17,11 +17,13 @@ class Suites:
     def run(self) -> str:
         tasks = [get_task(self.task)] if self.task else list(TASKS.values())
         lines = []
+        width = max(13, *(len(n) for n in SUITES))
+        family_width = max(11, *(len(s.family) for s in SUITES.values()))
         for spec in tasks:
             lines.append(f"{spec.name} ({spec.episode_length}-step episodes, {spec.control_mode})")
             for name in list_suites(spec.name, obs_mode="rgb"):
                 s = SUITES[name]
-                lines.append(f"  {name:<13} {s.family:<11} {s.description}")
+                lines.append(f"  {name:<{width}} {s.family:<{family_width}} {s.description}")
         return "\n".join(lines)
 
 
