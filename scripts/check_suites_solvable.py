@@ -2,8 +2,9 @@
 
 Sensing/actuation suites (obs-noise, action-noise, latency) perturb only what the policy sees
 and commands, not the task, so they are not planned here; nor are the image-only families
-(visual, camera, background: ``IMAGE_ONLY_FAMILIES``), which change no physics and which the
-planner, blind to images, solves exactly as ``id``.
+(visual, camera, background, photometric: ``IMAGE_ONLY_FAMILIES``), which change no physics
+and which the planner, blind to images, solves exactly as ``id``. The robot-state suites
+(a moved initial arm pose) are physical and planned.
 
 Usage: ``.venv/bin/python scripts/check_suites_solvable.py --seeds 5`` (prints a Markdown table).
 """
@@ -23,7 +24,9 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
-    physical = [s for s in SUITES if SUITES[s].family in ("id", "layout", "object", "scene")]
+    physical = [
+        s for s in SUITES if SUITES[s].family in ("id", "layout", "object", "scene", "robot-state")
+    ]
     print("| task | " + " | ".join(physical) + " |")
     print("|---|" + "---|" * len(physical))
     for task in args.tasks:

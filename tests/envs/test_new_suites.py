@@ -333,3 +333,12 @@ def test_vlafail_suites_lists_the_new_suites_with_their_families():
         line.index(SUITES[name].description) for name, line in zip(rows, lines[1:], strict=True)
     }
     assert len(starts) == 1
+
+
+@pytest.mark.slow
+def test_robot_init_remains_solvable():
+    from vlafail_rl.data.demos import make_demo
+
+    # "Not moving is never a valid action": the planner still solves the moved start (seen:
+    # seeds 0-2 of 0-3)
+    assert any(make_demo("PickCube", seed, suite="robot-init")["ok"] for seed in range(4))
