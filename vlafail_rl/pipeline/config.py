@@ -166,7 +166,10 @@ class CollectSettings:
     test_episodes: int = 50
     """Test rollouts per suite (ID and every OOD suite)."""
     suites: tuple[str, ...] = ()
-    """Test suites (empty: id and every OOD suite of the task)."""
+    """Test suites (empty: id and every OOD suite of the task, of ``families`` if given)."""
+    families: tuple[str, ...] = ()
+    """With ``suites`` empty: only the OOD suites of these families, plus ``id`` (empty: every
+    family). Presets use it to keep their suite list when new families are registered."""
     workers: int = 1
     """Collector worker processes."""
     ablation_executed: tuple[int, ...] = ()
@@ -174,6 +177,13 @@ class CollectSettings:
     own calibration and test rollouts (e.g. 4: twice the queries, a longer overlap)."""
 
     def __post_init__(self) -> None:
+        if self.suites and self.families:
+            raise ValueError(
+                f"collect.suites {self.suites!r} and collect.families {self.families!r}: give "
+                "one of them (families selects among every suite when suites is empty)"
+            )
+        if any(not isinstance(f, str) or not f for f in self.families):
+            raise ValueError(f"collect.families must be family names, got {self.families!r}")
         if any(
             isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in self.ablation_executed
         ):
@@ -323,6 +333,10 @@ PRESET_DESCRIPTIONS = {
     "(physical and image-only), 3 seeds; hours on 2 cores",
 }
 
+# The OOD families of state-observation suites the presets ran before the robot-state family
+# (issue 24) existed: quick, default and full keep their suites (and run time) as they were.
+STATE_PRESET_FAMILIES = ("layout", "object", "scene", "sensing", "actuation")
+
 PRESETS: dict[str, PipelineConfig] = {
     # `make demo`: PickCube end to end in minutes on a 2-core machine.
     "quick": PipelineConfig(
@@ -331,7 +345,9 @@ PRESETS: dict[str, PipelineConfig] = {
         # 150 / 3000 gives 86%. 100 / 2500 keeps the run within minutes.
         demos=DemoSettings(num=100, workers=2),
         train=TrainSettings(steps=2500, eval_episodes=10),
-        collect=CollectSettings(calibration_rollouts=30, test_episodes=10, workers=2),
+        collect=CollectSettings(
+            calibration_rollouts=30, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
+        ),
         calibration=CalibrationSettings(sizes=(20,)),
     ),
     # Image observations: the quick run with camera images (64 x 64 from the 128 x 128
@@ -363,7 +379,9 @@ PRESETS: dict[str, PipelineConfig] = {
         calibration=CalibrationSettings(sizes=(20,)),
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.
-    "default": PipelineConfig(collect=CollectSettings(ablation_executed=(4,))),
+    "default": PipelineConfig(
+        collect=CollectSettings(ablation_executed=(4,), families=STATE_PRESET_FAMILIES)
+    ),
     # The full benchmark of docs/results.md: six tasks, three seeds, the paper's two
     # calibration settings (n = 20 and 100: 130 calibration rollouts give 100 successes at
     # about 80% ID success) and 12 test rollouts per suite (8-9 suites, so 96-108 test
@@ -381,7 +399,11 @@ PRESETS: dict[str, PipelineConfig] = {
         run_dir=Path("runs/pipeline/full"),
         seeds=3,
         collect=CollectSettings(
-            calibration_rollouts=130, test_episodes=12, workers=2, ablation_executed=(4,)
+            calibration_rollouts=130,
+            test_episodes=12,
+            workers=2,
+            ablation_executed=(4,),
+            families=STATE_PRESET_FAMILIES,
         ),
         calibration=CalibrationSettings(sizes=(20, 100)),
     ),

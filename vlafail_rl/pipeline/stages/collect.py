@@ -16,9 +16,18 @@ __all__ = ["_Rollouts", "_collect_stage", "_suites"]
 
 
 def _suites(cfg: PipelineConfig, task: str) -> list[str]:
-    from vlafail_rl.envs import list_suites
+    """The test suites of ``task``: ``collect.suites``, or every suite of the task (of
+    ``collect.families`` if given, ``id`` always)."""
+    from vlafail_rl.envs import SUITES, list_suites
 
-    return list(cfg.collect.suites) if cfg.collect.suites else list_suites(task, cfg.obs_mode)
+    if cfg.collect.suites:
+        return list(cfg.collect.suites)
+    families = set(cfg.collect.families)
+    return [
+        s
+        for s in list_suites(task, cfg.obs_mode)
+        if not families or SUITES[s].is_id or SUITES[s].family in families
+    ]
 
 
 @dataclass(frozen=True)
