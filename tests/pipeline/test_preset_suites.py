@@ -48,7 +48,8 @@ def test_families_select_among_every_suite():
         "robot-init-mild",
         "robot-init",
     ]
-    with pytest.raises(ValueError, match=r"collect.suites \('id',\) and collect.families"):
-        CollectSettings(suites=("id",), families=("object",))
+    # named suites win over a preset's families (``vlafail pipeline quick --suites ...``)
+    named = preset("quick", collect=CollectSettings(suites=("id", "robot-init"), families=("x",)))
+    assert _suites(named, "PickCube") == ["id", "robot-init"]
     with pytest.raises(ValueError, match=r"collect.families must be family names, got \(''"):
         CollectSettings(families=("",))

@@ -169,7 +169,8 @@ class CollectSettings:
     """Test suites (empty: id and every OOD suite of the task, of ``families`` if given)."""
     families: tuple[str, ...] = ()
     """With ``suites`` empty: only the OOD suites of these families, plus ``id`` (empty: every
-    family). Presets use it to keep their suite list when new families are registered."""
+    family; ignored where ``suites`` names the suites). Presets use it to keep their suite
+    list when new families are registered."""
     workers: int = 1
     """Collector worker processes."""
     ablation_executed: tuple[int, ...] = ()
@@ -177,11 +178,6 @@ class CollectSettings:
     own calibration and test rollouts (e.g. 4: twice the queries, a longer overlap)."""
 
     def __post_init__(self) -> None:
-        if self.suites and self.families:
-            raise ValueError(
-                f"collect.suites {self.suites!r} and collect.families {self.families!r}: give "
-                "one of them (families selects among every suite when suites is empty)"
-            )
         if any(not isinstance(f, str) or not f for f in self.families):
             raise ValueError(f"collect.families must be family names, got {self.families!r}")
         if any(
