@@ -6,7 +6,9 @@
   :func:`register_task` / :func:`register_suite` add your own.
 - :func:`make_env`: a task and suite as an env: the ``ManiSkillEnv`` plus the suite's
   perturbation transforms (:class:`ObservationNoise`, :class:`ActionNoise`,
-  :class:`ActionLatency`; :func:`suite_transforms`), or the bare env where it perturbs nothing.
+  :class:`ActionLatency`, and on the camera images :class:`PixelBlur`, :class:`PixelNoise`,
+  :class:`JpegCompression`; :func:`suite_transforms`), or the bare env where it perturbs
+  nothing.
 - :func:`chunk_to_ee_positions`: a chunk's predicted absolute end-effector positions.
 
 Importing this package registers nothing with gymnasium; building an env does.
@@ -22,8 +24,11 @@ __getattr__, __dir__ = lazy_exports(
         "ActionLatency": "perturbations",
         "ActionNoise": "perturbations",
         "ChunkConfig": "chunking",
+        "JpegCompression": "photometric",
         "ManiSkillEnv": "maniskill",
         "ObservationNoise": "perturbations",
+        "PixelBlur": "photometric",
+        "PixelNoise": "photometric",
         "SUITES": "registry",
         "SuiteSpec": "registry",
         "TASK_INSTRUCTIONS": "instructions",
@@ -52,8 +57,11 @@ __all__ = [
     "ActionLatency",
     "ActionNoise",
     "ChunkConfig",
+    "JpegCompression",
     "ManiSkillEnv",
     "ObservationNoise",
+    "PixelBlur",
+    "PixelNoise",
     "SuiteSpec",
     "TaskSpec",
     "chunk_to_ee_positions",
