@@ -45,6 +45,8 @@ class VLAFailPickCube(OODMixin, PickCubeEnv):
     - OOD (layout): the cube spawns in the ring out to ``layout_scale`` x 0.1 (goal unchanged);
     - OOD (object): cube size x ``object_scale``, mass x ``mass_scale``, ``friction``;
     - OOD (scene): ``num_distractors`` cubes around the cube.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - the cube is within 0.025 m of the goal and the robot is static.
@@ -74,6 +76,8 @@ class VLAFailStackCube(OODMixin, StackCubeEnv):
       to ``layout_scale`` x the shared-offset square [-0.1, 0.1]^2;
     - OOD (object): mass x ``mass_scale`` and ``friction`` of both cubes (size is fixed);
     - OOD (scene): ``num_distractors`` cubes around cube A.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - cube A rests on cube B (xy offset within the cubes' half diagonal + 0.005 m, height
@@ -119,6 +123,8 @@ class VLAFailPushCube(_CubeGoalTask, PushCubeEnv):
       [0.1, ``layout_scale`` x 0.1] (x stays in the training range, keeping the goal reachable);
     - OOD (object): cube size x ``object_scale``, mass x ``mass_scale``, ``friction``;
     - OOD (scene): ``num_distractors`` cubes around the cube.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - the cube's xy is within the goal radius (0.1 m) and it stays on the table.
@@ -136,6 +142,8 @@ class VLAFailPullCube(_CubeGoalTask, PullCubeEnv):
       [0.1, ``layout_scale`` x 0.1] (x stays in the training range);
     - OOD (object): cube size x ``object_scale``, mass x ``mass_scale``, ``friction``;
     - OOD (scene): ``num_distractors`` cubes around the cube.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - the cube's xy is within the goal radius (0.1 m).
@@ -150,6 +158,8 @@ class VLAFailLiftPegUpright(OODMixin, LiftPegUprightEnv):
     - OOD (layout): the peg spawns in the ring out to ``layout_scale`` x 0.1;
     - OOD (object): mass x ``mass_scale`` and ``friction`` (size is fixed);
     - OOD (scene): ``num_distractors`` cubes around the peg.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - the peg stands upright (its tilt within 0.08 rad of vertical) at the resting height of its
@@ -171,6 +181,8 @@ class VLAFailPegInsertionSide(OODMixin, PegInsertionSideEnv):
     - OOD (layout): the peg spawns in the ring out to ``layout_scale`` x its spawn rectangle;
     - OOD (object): peg mass x ``mass_scale`` and ``friction`` (sizes stay task-randomised);
     - OOD (scene): ``num_distractors`` cubes around the peg.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - the peg's head is inside the hole: at least 0.015 m deep, within the hole radius.
@@ -191,6 +203,8 @@ class VLAFailPlaceSphere(OODMixin, PlaceSphereEnv):
       [0.1, ``layout_scale`` x 0.1] (x stays in the training range, clear of the bin);
     - OOD (object): the ball's mass x ``mass_scale`` and ``friction`` (size is fixed);
     - OOD (scene): ``num_distractors`` cubes around the ball.
+    - OOD (robot state): the arm's initial joints (the rest pose + N(0, 0.02) per joint) +
+      N(0, ``robot_init_noise``), clipped to the joint limits;
 
     **Success Conditions:**
     - the ball rests in the bin (xy within 0.005 m of the bin's centre, on its floor), is
