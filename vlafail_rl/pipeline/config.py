@@ -166,11 +166,11 @@ class CollectSettings:
     test_episodes: int = 50
     """Test rollouts per suite (ID and every OOD suite)."""
     suites: tuple[str, ...] = ()
-    """Test suites (empty: id and every OOD suite of the task, of ``families`` if given)."""
+    """Test suites (empty: id and every OOD suite of the task, of the families if given)."""
     families: tuple[str, ...] = ()
-    """With ``suites`` empty: only the OOD suites of these families, plus ``id`` (empty: every
-    family; ignored where ``suites`` names the suites). Presets use it to keep their suite
-    list when new families are registered."""
+    """With no suites named: only the OOD suites of these families, plus id (empty: every
+    family; ignored where suites are named). Presets use it to keep their suite list when
+    new families are registered."""
     workers: int = 1
     """Collector worker processes."""
     ablation_executed: tuple[int, ...] = ()
