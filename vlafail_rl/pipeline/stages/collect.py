@@ -16,13 +16,22 @@ __all__ = ["_Rollouts", "_collect_stage", "_suites"]
 
 
 def _suites(cfg: PipelineConfig, task: str, language: bool = False) -> list[str]:
-    """The run's test suites: those it names, else every suite of the task (the language
-    suites too where the policy reads an instruction, ``language``)."""
-    from vlafail_rl.envs import list_suites
+    """The test suites of ``task``: ``collect.suites``, or every suite of the task (of
+    ``collect.families`` if given, ``id`` always; the language suites too where the policy
+    reads an instruction, ``language``)."""
+    from vlafail_rl.envs import SUITES, list_suites
 
     if cfg.collect.suites:
         return list(cfg.collect.suites)
-    return list_suites(task, cfg.obs_mode, language=language)
+    families = set(cfg.collect.families)
+    return [
+        s
+        for s in list_suites(task, cfg.obs_mode, language=language)
+        if not families
+        or SUITES[s].is_id
+        or SUITES[s].family in families
+        or SUITES[s].language is not None
+    ]
 
 
 def _reads_instructions(trained: Trained) -> bool:
