@@ -2,7 +2,9 @@
 
 ``mean +- t_{(1+c)/2, S-1} * sd / sqrt(S)`` with the sample standard deviation (ddof = 1), as
 ``docs/method.md`` fixes it. The t quantile comes from the regularised incomplete beta
-function (Lentz's continued fraction) inverted by bisection, accurate to ~1e-12.
+function (Lentz's continued fraction) inverted by bisection, accurate to ~1e-12. The same
+function, inverted directly (:func:`beta_quantile`), gives the exact (Clopper-Pearson)
+binomial interval of a rate, :func:`clopper_pearson`.
 """
 
 from __future__ import annotations
@@ -15,7 +17,13 @@ import numpy as np
 
 from vlafail_rl._validation import to_numpy_1d
 
-__all__ = ["ConfidenceInterval", "seed_confidence_interval", "student_t_quantile"]
+__all__ = [
+    "ConfidenceInterval",
+    "beta_quantile",
+    "clopper_pearson",
+    "seed_confidence_interval",
+    "student_t_quantile",
+]
 
 
 def _betacf(a: float, b: float, x: float) -> float:
@@ -87,6 +95,64 @@ def student_t_quantile(p: float, df: float) -> float:
         if hi - lo < 1e-13 * max(1.0, hi):
             break
     return 0.5 * (lo + hi)
+
+
+def beta_quantile(p: float, a: float, b: float) -> float:
+    """Quantile of the Beta(``a``, ``b``) distribution: the ``x`` in [0, 1] with
+    ``I_x(a, b) = p``, by bisection on the regularised incomplete beta (to ~1e-15).
+
+    Example:
+        >>> round(beta_quantile(0.5, 1.0, 1.0), 12), round(beta_quantile(0.25, 2.0, 1.0), 12)
+        (0.5, 0.5)
+    """
+    if not 0.0 <= p <= 1.0:
+        raise ValueError(f"p must lie in [0, 1], got {p!r}")
+    if not (a > 0 and b > 0):
+        raise ValueError(f"beta parameters must be positive, got a={a!r}, b={b!r}")
+    if p in (0.0, 1.0):
+        return float(p)
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _betainc(a, b, mid) < p:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-16:
+            break
+    return 0.5 * (lo + hi)
+
+
+def clopper_pearson(count: int, total: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) interval of a binomial rate, ``count`` of ``total``.
+
+    With ``a = 1 - confidence``: the lower end is the ``a/2`` quantile of
+    Beta(count, total - count + 1) (0 when ``count = 0``), the upper end the ``1 - a/2``
+    quantile of Beta(count + 1, total - count) (1 when ``count = total``). Equivalently, the
+    lower end is the rate at which seeing ``count`` or more has probability ``a/2``, the upper
+    end the rate at which seeing ``count`` or fewer has probability ``a/2``.
+
+    Raises:
+        ValueError: for ``total < 1``, a count outside ``[0, total]`` or a bad ``confidence``.
+
+    Example:
+        >>> low, high = clopper_pearson(0, 10)
+        >>> low, round(high, 4)
+        (0.0, 0.3085)
+    """
+    for name, v in (("count", count), ("total", total)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise ValueError(f"{name} must be an int, got {v!r}")
+    if total < 1:
+        raise ValueError(f"a binomial interval needs at least 1 trial, got total={total!r}")
+    if not 0 <= count <= total:
+        raise ValueError(f"count must lie in [0, total={total}], got {count!r}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence!r}")
+    a = 1.0 - confidence
+    low = 0.0 if count == 0 else beta_quantile(a / 2.0, count, total - count + 1)
+    high = 1.0 if count == total else beta_quantile(1.0 - a / 2.0, count + 1, total - count)
+    return low, high
 
 
 @dataclass(frozen=True)
