@@ -266,6 +266,9 @@ class PipelineConfig:
     horizon) or end-on-success (an episode ends at its first success). Rollouts are collected
     at the fixed horizon and read under both protocols (an end-on-success episode is the
     fixed-horizon one cut after its first success); the report shows both."""
+    bootstrap_resamples: int = 1000
+    """Resamples of the episode bootstrap (episodes resampled within each suite) behind the
+    report's episode-bootstrap intervals and the paired FAIL - LLMD differences."""
     demos: DemoSettings = field(default_factory=DemoSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     llmd: LLMDSettings = field(default_factory=LLMDSettings)
@@ -286,7 +289,7 @@ class PipelineConfig:
         _check_image_size(self.image_size)
         if not self.tasks:
             raise ValueError("tasks names no task")
-        _positive("pipeline", seeds=self.seeds)
+        _positive("pipeline", seeds=self.seeds, bootstrap_resamples=self.bootstrap_resamples)
         from vlafail_rl.calibration import min_calibration_size
 
         need = min_calibration_size(self.calibration.cp_alpha)

@@ -35,6 +35,7 @@ from vlafail_rl.pipeline.readings import (
     protocol_view,
     time_scores,
 )
+from vlafail_rl.pipeline.statistics import episode_statistics
 
 __all__ = [
     "aggregate_seeds",
@@ -206,7 +207,7 @@ def _protocol_readings(
     readings: dict[str, Any] = {}
     skipped: dict[str, str] = {}
     for protocol in protocols:
-        seeds = []
+        seeds, views = [], []
         for ts in loaded:
             view = protocol_view(
                 ts.calibration, ts.calibration_meta, ts.test, ts.test_meta, protocol
@@ -223,8 +224,18 @@ def _protocol_readings(
                 skipped[protocol] = why
                 break
             seeds.append(evaluate_view(view, cfg.calibration.cp_alpha, cfg.calibration.sizes))
+            views.append(view)
         if protocol not in skipped:
             readings[protocol] = _reading(view, seeds)
+            largest = str(max(cfg.calibration.sizes))
+            readings[protocol]["episode_stats"] = episode_statistics(
+                views,
+                [s["thresholds"][largest] for s in seeds],
+                _main_detectors(list(views[0].test)),
+                fail_members(),
+                cfg.calibration.cp_alpha,
+                n_resamples=cfg.bootstrap_resamples,
+            )
     return readings, skipped
 
 
@@ -239,7 +250,8 @@ def evaluate_stage(
         "alpha": cfg.calibration.cp_alpha,
         "calibration_sizes": list(cfg.calibration.sizes),
         "protocol": cfg.protocol,
-        "readings": 2,  # the version of what this stage computes
+        "readings": 3,  # the version of what this stage computes
+        "bootstrap_resamples": cfg.bootstrap_resamples,
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -257,6 +269,7 @@ def evaluate_stage(
             "summary": head["summary"],
             "by_size": head["by_size"],
             "ablations": head["ablations"],
+            "episode_stats": head["episode_stats"],
             "acc_vmin": scores[0].get("vmin"),
             "seeds": head["seeds"],
             "readings": readings,
