@@ -27,6 +27,7 @@ from vlafail_rl.report.readings import (
     time_warnings,
     vmin_lines,
 )
+from vlafail_rl.report.statistics import sampling_line, statistics_items
 from vlafail_rl.report.tables import (
     Table,
     ablation_tables,
@@ -131,7 +132,16 @@ def build_report(
         aim_items.append(head + "\n".join(f"- {a}" for a in aims(pdocs)))
     sections.append(("Aims checked on these results", aim_items))
     headline = docs[0].get("protocol", "fixed-horizon")
-    sections.append((f"Failure detection (Table 1 analogue, {headline})", [*main_tables(docs)]))
+    sampling = sampling_line(docs)
+    sections.append(
+        (
+            f"Failure detection (Table 1 analogue, {headline})",
+            [*main_tables(docs), *([sampling] if sampling else [])],
+        )
+    )
+    stats = statistics_items(docs)
+    if stats:
+        sections.append((f"Statistics over episodes ({headline})", [*stats]))
     if protocols:
         warnings = time_warnings(docs)
         sections.append(
