@@ -32,6 +32,9 @@ __all__ = [
     "preset_of",
 ]
 
+SAMPLING_MODES = ("fixed", "parallel")
+"""``collect.noise``: how the policy's actions are sampled during collection."""
+
 BASELINE_NAMES = ("ace", "stac", "diff")
 """The paper's baselines, the default; any registered replay detector may be named."""
 
@@ -172,8 +175,18 @@ class CollectSettings:
     ablation_executed: tuple[int, ...] = ()
     """Other R (actions executed per query) to run the same checkpoint with, each with its
     own calibration and test rollouts (e.g. 4: twice the queries, a longer overlap)."""
+    noise: Literal["fixed", "parallel"] = "fixed"
+    """Sampling of every collection (calibration and test rollouts): fixed (actions from the
+    fixed prior a0*, the benchmark's default so far) or parallel (actions from fresh noise,
+    LLMD from a0* in the same pass, the paper's default). Thresholds are calibrated and used
+    under one mode: a change recollects everything after the LLMD fit."""
 
     def __post_init__(self) -> None:
+        if self.noise not in SAMPLING_MODES:
+            raise ValueError(
+                f"collect.noise must be 'fixed' (actions from a0*) or 'parallel' (fresh noise "
+                f"for actions, LLMD from a0*), got {self.noise!r}"
+            )
         if any(
             isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in self.ablation_executed
         ):

@@ -252,6 +252,7 @@ def evaluate_stage(
         "protocol": cfg.protocol,
         "readings": 3,  # the version of what this stage computes
         "bootstrap_resamples": cfg.bootstrap_resamples,
+        "sampling": cfg.collect.noise,
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -261,6 +262,7 @@ def evaluate_stage(
         doc = {
             "task": task,
             "protocol": cfg.protocol,
+            "sampling": cfg.collect.noise,
             "protocols": list(readings),
             "skipped_protocols": skipped,
             "num_seeds": len(loaded),

@@ -58,6 +58,8 @@ def _collect_stage(
         "ema": cfg.acc.ema,
         "start": cfg.acc.start,
         **({} if what.executed is None else {"executed": what.executed}),
+        # fixed (the default) adds nothing, so the keys of runs from before the setting stay
+        **({} if cfg.collect.noise == "fixed" else {"noise": cfg.collect.noise}),
     }
 
     def make(d: Path) -> dict[str, Any]:
@@ -81,6 +83,7 @@ def _collect_stage(
                 obs_mode=cfg.obs_mode,
                 image_size=cfg.image_size if cfg.obs_mode == "rgb" else None,
                 executed=what.executed,
+                noise=cfg.collect.noise,
             )
         )
         return {"path": str(d), "suite": what.suite}
