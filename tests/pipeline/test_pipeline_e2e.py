@@ -118,6 +118,10 @@ def test_every_stage_runs_and_the_report_holds_real_results(first):
         "ACC settings",
         "Actions executed per query (R)",
         "Time (control)",
+        "Statistics over episodes",
+        "paired episode bootstrap",
+        "FAIL's false alarms on successful ID test episodes",
+        "Sampling: fixed: actions from a0*",
     ):
         assert heading in md, heading
     r4 = load_rollouts(Path(result["runs"][0]["tests"][0]["path"]).parent / "rollouts-test-id-R4")
@@ -131,6 +135,15 @@ def test_every_stage_runs_and_the_report_holds_real_results(first):
     assert doc["num_test"] == 8 and len(doc["seeds"]) == 2
     assert list(doc["summary"]) == ["ace", "diff", "stac", "acc", "llmd", "fail"]
     assert {"llmd_global", "acc_novnorm", "acc_O2"} <= set(doc["ablations"])
+    stats = doc["episode_stats"]
+    assert doc["sampling"] == "fixed" and stats["settings"]["seeds_averaged"] == 2
+    for d in doc["summary"]:  # the bootstrap's estimate is the seed mean of the summary
+        for m in ("aucpr", "aucpdt"):
+            assert stats["bootstrap"][d][m]["estimate"] == pytest.approx(
+                doc["summary"][d][m]["mean"], abs=1e-12
+            )
+    assert stats["false_alarm"]["bound"] == 2 * cfg.calibration.cp_alpha
+    assert set(stats["benign_ood"]) == {"heavy"}
     _check_wandb_runs(cfg, result)
 
 
