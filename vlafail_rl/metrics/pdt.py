@@ -194,6 +194,13 @@ def pdt_curve(scores: Any, failed: Any) -> PDTCurve:
         ([0.1, 0.9], [0.5, 1.0], [0.0, 0.5])
     """
     episodes, labels = validate_labelled_scores(scores, failed)
+    return curve_of_validated(episodes, labels)
+
+
+def curve_of_validated(episodes: list[np.ndarray], labels: np.ndarray) -> PDTCurve:
+    """:func:`pdt_curve` of scores and labels already validated by
+    :func:`validate_labelled_scores` (float64 episodes, both classes present), for callers
+    that evaluate many subsets of one validated set (the episode bootstrap)."""
     thresholds, precision, pdt = _candidate_points(episodes, labels)
     kept = np.sort(_pareto(precision, pdt))[::-1]  # ascending threshold
     return PDTCurve(

@@ -69,7 +69,12 @@ def pr_curve(scores: Any, failed: Any) -> PRCurve:
         ([0.4, 0.6, 0.9, inf], [1.0, 1.0, 0.5, 0.0])
     """
     episodes, labels = validate_labelled_scores(scores, failed)
-    maxima = episode_maxima(episodes)
+    return curve_of_maxima(episode_maxima(episodes), labels)
+
+
+def curve_of_maxima(maxima: np.ndarray, labels: np.ndarray) -> PRCurve:
+    """:func:`pr_curve` from validated episode maxima and labels (both classes present),
+    for callers that evaluate many subsets of one validated set (the episode bootstrap)."""
     order = np.argsort(-maxima, kind="stable")
     m_sorted = maxima[order]
     y_sorted = labels[order]

@@ -26,8 +26,8 @@ from vlafail_rl.metrics.bootstrap import (
     paired_difference,
     percentile_interval,
 )
-from vlafail_rl.metrics.pdt import aucpdt
-from vlafail_rl.metrics.pr import aucpr
+from vlafail_rl.metrics.pdt import curve_of_validated
+from vlafail_rl.metrics.pr import curve_of_maxima, episode_maxima
 from vlafail_rl.pipeline.readings import ProtocolView
 
 __all__ = ["ID_SUITE", "alarms", "episode_statistics"]
@@ -45,9 +45,15 @@ class _SeedMeanMetrics:
     same array)."""
 
     def __init__(self, views: Sequence[ProtocolView], detectors: Sequence[str]) -> None:
+        from vlafail_rl._validation import as_episode_scores
+        from vlafail_rl.metrics.pr import episode_maxima
+
         self.views = views
         self.detectors = list(detectors)
         self.failed = views[0].failed
+        # validated once: every replicate evaluates subsets of these arrays
+        self.scores = [{d: as_episode_scores(v.test[d], d) for d in detectors} for v in views]
+        self.maxima = [{d: episode_maxima(s[d]) for d in detectors} for s in self.scores]
         self._last: np.ndarray | None = None
         self._values: dict[tuple[str, str], float] = {}
 
@@ -61,12 +67,16 @@ class _SeedMeanMetrics:
             (d, m): [] for d in [*self.detectors, "fail"] for m in METRICS
         }
         if f.any() and not f.all():
-            for view in self.views:
-                test = {d: [view.test[d][j] for j in idx] for d in self.detectors}
+            for scores, maxima in zip(self.scores, self.maxima, strict=True):
+                test = {d: [scores[d][j] for j in idx] for d in self.detectors}
                 test["fail"] = fail_scores(test)
-                for d in out:
-                    fn = aucpr if d[1] == "aucpr" else aucpdt
-                    out[d].append(fn(test[d[0]], f))
+                top = {d: maxima[d][idx] for d in self.detectors}
+                top["fail"] = episode_maxima(test["fail"])
+                for d, m in out:
+                    if m == "aucpr":
+                        out[(d, m)].append(curve_of_maxima(top[d], f).average_precision)
+                    else:
+                        out[(d, m)].append(curve_of_validated(test[d], f).area)
         self._last = idx
         self._values = {k: float(np.mean(v)) if v else math.nan for k, v in out.items()}
         return self._values
