@@ -32,6 +32,9 @@ __all__ = [
     "preset_of",
 ]
 
+SAMPLING_MODES = ("fixed", "parallel")
+"""``collect.noise``: how the policy's actions are sampled during collection."""
+
 BASELINE_NAMES = ("ace", "stac", "diff")
 """The paper's baselines, the default; any registered replay detector may be named."""
 
@@ -182,10 +185,20 @@ class CollectSettings:
     ablation_executed: tuple[int, ...] = ()
     """Other R (actions executed per query) to run the same checkpoint with, each with its
     own calibration and test rollouts (e.g. 4: twice the queries, a longer overlap)."""
+    noise: Literal["fixed", "parallel"] = "fixed"
+    """Sampling of every collection (calibration and test rollouts): fixed (actions from the
+    fixed prior a0*, the benchmark's default so far) or parallel (actions from fresh noise,
+    LLMD from a0* in the same pass, the paper's default). Thresholds are calibrated and used
+    under one mode: a change recollects everything after the LLMD fit."""
 
     def __post_init__(self) -> None:
         if any(not isinstance(f, str) or not f for f in self.families):
             raise ValueError(f"collect.families must be family names, got {self.families!r}")
+        if self.noise not in SAMPLING_MODES:
+            raise ValueError(
+                f"collect.noise must be 'fixed' (actions from a0*) or 'parallel' (fresh noise "
+                f"for actions, LLMD from a0*), got {self.noise!r}"
+            )
         if any(
             isinstance(r, bool) or not isinstance(r, int) or r < 1 for r in self.ablation_executed
         ):
@@ -278,6 +291,9 @@ class PipelineConfig:
     horizon) or end-on-success (an episode ends at its first success). Rollouts are collected
     at the fixed horizon and read under both protocols (an end-on-success episode is the
     fixed-horizon one cut after its first success); the report shows both."""
+    bootstrap_resamples: int = 1000
+    """Resamples of the episode bootstrap (episodes resampled within each suite) behind the
+    report's episode-bootstrap intervals and the paired FAIL - LLMD differences."""
     demos: DemoSettings = field(default_factory=DemoSettings)
     train: TrainSettings = field(default_factory=TrainSettings)
     llmd: LLMDSettings = field(default_factory=LLMDSettings)
@@ -298,7 +314,7 @@ class PipelineConfig:
         _check_image_size(self.image_size)
         if not self.tasks:
             raise ValueError("tasks names no task")
-        _positive("pipeline", seeds=self.seeds)
+        _positive("pipeline", seeds=self.seeds, bootstrap_resamples=self.bootstrap_resamples)
         from vlafail_rl.calibration import min_calibration_size
 
         need = min_calibration_size(self.calibration.cp_alpha)
