@@ -156,5 +156,10 @@ class _Rollouts:
                     executed,
                 )
             )
-            for suite in _suites(c, self.task, _reads_instructions(self.trained))
+            for suite in self._test_suites()
         ]
+
+    def _test_suites(self) -> list[str]:
+        if self.cfg.collect.suites:  # named: no need to look at the policy
+            return list(self.cfg.collect.suites)
+        return _suites(self.cfg, self.task, _reads_instructions(self.trained))
