@@ -110,3 +110,56 @@ def test_a_tiny_multitask_run_trains_evaluates_and_writes_one_policy_per_task(tm
         assert view["fingerprint"] == summary["fingerprint"]
         doc = json.loads((tmp_path / "mt" / task / "summary.json").read_text())
         assert doc["id_success"] == summary["id_success"][task]
+    _fit_and_collect_through_the_library(tmp_path, summary)
+
+
+def _fit_and_collect_through_the_library(tmp_path, summary):
+    """The LLMD stage's input over both tasks, then a scored language-suite collection."""
+    from vlafail_rl.data.config import CollectConfig
+    from vlafail_rl.data.rollouts import collect_rollouts, load_rollouts
+    from vlafail_rl.pipeline.config import LLMDSettings, PipelineConfig
+    from vlafail_rl.pipeline.stages.llmd import _fit_obs, _fit_tasks
+    from vlafail_rl.pipeline.stages.results import Demos, Trained
+    from vlafail_rl.policies import load_chunked_policy
+    from vlafail_rl.policies.text import decode_bytes
+    from vlafail_rl.training import fit_llmd
+
+    view = tmp_path / "mt" / "PushCube" / "checkpoint"
+    trained = Trained.from_record({"key": "t", "checkpoint": str(view)})
+    demos = Demos.from_record({"key": "d", "path": str(tmp_path / "demos" / "PushCube")})
+    policy, meta = load_chunked_policy(view)
+    cfg = PipelineConfig(demo_root=tmp_path / "demos", run_dir=tmp_path / "run")
+    assert _fit_tasks(cfg, demos, trained) == list(TASKS)
+    obs, pixels = _fit_obs(cfg, demos, policy, list(TASKS))
+    frames = sum(_frames(tmp_path / "demos" / t) for t in TASKS)
+    assert obs.shape == (frames, 42 + INSTRUCTION_BYTES) and pixels is None
+    said = {decode_bytes(row[42:]) for row in obs}
+    assert said == {t for k in TASKS for t in TASK_INSTRUCTIONS[k]}  # the fine-tuning set
+    own = PipelineConfig(demo_root=tmp_path / "demos", llmd=LLMDSettings(scope="task"))
+    assert _fit_tasks(own, demos, trained) == ["PushCube"]
+    stats = fit_llmd(policy, obs, meta["fingerprint"])
+    stats.save(tmp_path / "stats.safetensors")
+    out = collect_rollouts(
+        CollectConfig(
+            ckpt=view,
+            stats=tmp_path / "stats.safetensors",
+            task="PushCube",
+            suite="lang-other-task",
+            episodes=1,
+            out=tmp_path / "rollouts",
+        ),
+        progress=False,
+    )
+    (episode,) = load_rollouts(out)
+    told = {
+        decode_bytes(row[42:]) for row in episode.steps["observation"].reshape(-1, obs.shape[1])
+    }
+    assert told == {TASK_INSTRUCTIONS["PullCube"][0]}  # PushCube told PullCube's instruction
+    assert episode.steps["llmd"].numel() > 0
+
+
+def _frames(path):
+    from vlafail_rl.data.demos import load_dataset
+
+    _, doc = load_dataset(path)
+    return doc["num_episodes"] * doc["horizon"]
