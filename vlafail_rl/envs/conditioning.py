@@ -35,9 +35,9 @@ class InstructionObservation(Transform):
         >>> from vlafail_rl.envs import ManiSkillEnv
         >>> from torchrl.envs import TransformedEnv
         >>> env = TransformedEnv(ManiSkillEnv("PickCube", seed=0),
-        ...     InstructionObservation("pick up the cube", Conditioning(32)))
+        ...     InstructionObservation("pick up the cube", Conditioning(64)))
         >>> env.reset()["observation"].shape
-        torch.Size([128])
+        torch.Size([160])
         >>> env.close()
     """
 

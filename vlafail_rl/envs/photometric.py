@@ -34,7 +34,7 @@ from torchrl.data import Composite
 from torchrl.envs import Transform
 
 from vlafail_rl._seeds import PIXEL_NOISE_SALT
-from vlafail_rl.envs.perturbations import _NoiseStream
+from vlafail_rl.envs._noise import _NoiseStream
 from vlafail_rl.envs.registry import check_jpeg_quality
 
 __all__ = ["JpegCompression", "PixelBlur", "PixelNoise", "gaussian_kernel"]
