@@ -347,6 +347,9 @@ PRESET_DESCRIPTIONS = {
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
     "full": "the six-task benchmark of docs/results.md (3 seeds)",
+    "multitask": "one instruction-conditioned policy for five tasks (docs/results-multitask.md; "
+    "give it with --ckpt-root from 'vlafail train-multitask' and --demo-root): the state and "
+    "language suites, 3 seeds",
     "rgb": "the image benchmark: PickCube and PushCube with image policies, every suite "
     "(physical and image-only), 3 seeds; hours on 2 cores",
 }
@@ -394,6 +397,19 @@ PRESETS: dict[str, PipelineConfig] = {
         demos=DemoSettings(num=100, workers=2),
         train=TrainSettings(steps=2500, eval_episodes=10),
         collect=CollectSettings(calibration_rollouts=60, test_episodes=10, workers=2),
+        calibration=CalibrationSettings(sizes=(20,)),
+    ),
+    # One instruction-conditioned policy for five tasks (docs/results-multitask.md): trained
+    # outside the pipeline (`vlafail train-multitask`) and given with --ckpt-root and
+    # --demo-root; the language suites join the state families; 3 seeds. 40 calibration
+    # rollouts: the calibration set is their successes (20 at 50% ID success).
+    "multitask": PipelineConfig(
+        tasks=("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere"),
+        run_dir=Path("runs/pipeline/multitask"),
+        seeds=3,
+        collect=CollectSettings(
+            calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
+        ),
         calibration=CalibrationSettings(sizes=(20,)),
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.
