@@ -77,8 +77,10 @@ def publish(
     return docs
 
 
-def main(argv: list[str] | None = None) -> dict:
-    args = tyro.cli(Args, args=argv)
+def main(argv: list[str] | None = None, default: Args | None = None) -> dict:
+    """Runs (or, with ``--report-only``, reads) the pipeline and publishes its report;
+    ``default`` replaces the defaults the flags override (e.g. another preset's)."""
+    args = tyro.cli(Args, args=argv, default=default)
     cfg = args.pipeline
     cfg.run_dir.mkdir(parents=True, exist_ok=True)
     if args.overhead and not (cfg.run_dir / "overhead.json").is_file():
