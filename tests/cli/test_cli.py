@@ -134,6 +134,7 @@ def test_suites_lists_every_task_and_rejects_unknown_ones(capsys):
     ):
         assert task in out
     assert "latency" in out and "distractors" in out
+    assert "lang-garbled    language" in out and "(instruction policies only)" in out
     assert main(["suites", "--task", "Juggle"]) == 2
     assert "valid tasks: PickCube" in capsys.readouterr().err
 

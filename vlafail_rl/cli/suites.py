@@ -9,7 +9,8 @@ from vlafail_rl.envs.registry import SUITES, TASKS, get_task, list_suites
 
 @dataclass
 class Suites:
-    """List the tasks (horizon, control mode) and their ID and OOD suites, image-only ones too."""
+    """List the tasks (horizon, control mode) and their ID and OOD suites, image-only and
+    language ones too."""
 
     task: str | None = None
     """Only this task."""
@@ -21,9 +22,10 @@ class Suites:
         family_width = max(11, *(len(s.family) for s in SUITES.values()))
         for spec in tasks:
             lines.append(f"{spec.name} ({spec.episode_length}-step episodes, {spec.control_mode})")
-            for name in list_suites(spec.name, obs_mode="rgb"):
+            for name in list_suites(spec.name, obs_mode="rgb", language=True):
                 s = SUITES[name]
-                lines.append(f"  {name:<{width}} {s.family:<{family_width}} {s.description}")
+                note = " (instruction policies only)" if s.language is not None else ""
+                lines.append(f"  {name:<{width}} {s.family:<{family_width}} {s.description}{note}")
         return "\n".join(lines)
 
 
