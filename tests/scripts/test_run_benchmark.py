@@ -44,3 +44,16 @@ def test_publish_appends_pages_after_the_report_without_their_headers(tmp_path):
     assert "](results-rgb/figures/B_curves.png)" in text  # the appended page's, unchanged
     assert (docs.parent / "results" / "figures" / "A_curves.png").read_bytes() == b"png"
     assert text.count("<!-- generated") == 1
+
+
+def test_run_multitask_starts_from_the_multitask_preset():
+    import subprocess
+
+    script = SCRIPT.with_name("run_multitask.py")
+    out = subprocess.run(
+        [sys.executable, str(script), "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    flat = " ".join(out.replace("│", " ").split())  # the help box wraps lines
+    assert "docs/results-multitask.md" in flat
+    assert "(default: runs/pipeline/multitask)" in flat  # the preset's run folder
+    assert "PickCube PushCube PullCube StackCube PlaceSphere" in flat
