@@ -25,10 +25,47 @@ def _llmd_stage(cfg: PipelineConfig, demos: Demos, trained: Trained, cache: Stag
     def run(name: str, offset: int, token_wise: bool) -> LLMDFit:
         inputs = {**base, "noise_offset": offset, "token_wise": token_wise}
         make = _fit(cfg, demos, trained, offset, token_wise, tasks)
+        if tasks is not None and len(tasks) > 1:
+            make = _shared(cfg, trained, tasks, name, inputs, make, cache)
         return LLMDFit.from_record(cache.run(name, inputs, make))
 
     seeds = tuple(run(f"llmd-seed{s}", s, True) for s in range(cfg.seeds))
     return LLMDFits(seeds, run("llmd-global", 0, False) if cfg.ablations else None)
+
+
+SHARED_FOLDER = "multitask-llmd"
+"""The run folder's subfolder of the fits every task of a multi-task policy shares."""
+
+
+def _shared(
+    cfg: PipelineConfig,
+    trained: Trained,
+    tasks: list[str],
+    name: str,
+    inputs: dict[str, Any],
+    make: Callable[[Path], dict[str, Any]],
+    cache: StageCache,
+) -> Callable[[Path], dict[str, Any]]:
+    """A fit over all of a multi-task policy's tasks is the same for each of them: it runs
+    once, cached under ``<run_dir>/multitask-llmd/<name>`` by what it depends on (the
+    checkpoint's fingerprint, the demos' digests, the settings), and each task's stage copies
+    its statistics file."""
+
+    def copy(d: Path) -> dict[str, Any]:
+        import shutil
+
+        from vlafail_rl.pipeline.cache import StageCache as Cache
+
+        shared_inputs = {k: v for k, v in inputs.items() if k not in ("train", "demos")} | {
+            "fingerprint": trained.fingerprint,
+            "tasks": sorted(tasks),
+        }
+        shared = Cache(Path(cfg.run_dir) / SHARED_FOLDER, hook=cache.hook)
+        record = shared.run(name, shared_inputs, make)
+        path = Path(shutil.copy2(record["path"], d / "llmd_stats.safetensors"))
+        return {"path": str(path), "num_samples": record["num_samples"], "shared": record["key"]}
+
+    return copy
 
 
 def _fit_tasks(cfg: PipelineConfig, demos: Demos, trained: Trained) -> list[str] | None:
