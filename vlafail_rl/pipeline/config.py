@@ -402,11 +402,13 @@ PRESETS: dict[str, PipelineConfig] = {
     # One instruction-conditioned policy for five tasks (docs/results-multitask.md): trained
     # outside the pipeline (`vlafail train-multitask`) and given with --ckpt-root and
     # --demo-root; the language suites join the state families; 3 seeds. 40 calibration
-    # rollouts: the calibration set is their successes (20 at 50% ID success).
+    # rollouts: the calibration set is their successes (20 at 50% ID success). At least 100
+    # demos per task (docs/policies.md trains on 100, StackCube 200).
     "multitask": PipelineConfig(
         tasks=("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere"),
         run_dir=Path("runs/pipeline/multitask"),
         seeds=3,
+        demos=DemoSettings(num=100, workers=2),
         collect=CollectSettings(
             calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
