@@ -472,6 +472,28 @@ def _load_detector_inputs(
     return stats, thresholds
 
 
+def _checked_conditioning(policy: Any, task: str, suite: str, obs_mode: str) -> Any:
+    """The policy's instruction layout (None without one), after checking here, before any
+    worker starts, that its text encoder takes the suite's instruction."""
+    from vlafail_rl.envs import get_suite, get_task
+    from vlafail_rl.envs.instructions import suite_instruction
+    from vlafail_rl.policies.interface import conditioning_of
+
+    cond = conditioning_of(policy)
+    spec = get_suite(task, suite, obs_mode)
+    if cond is None:
+        if spec.language is not None:
+            raise ValueError(
+                f"suite {suite!r} changes the instruction, and this policy reads none: "
+                "language suites need an instruction-conditioned policy"
+            )
+        return None
+    check = getattr(policy, "check_instruction", None)
+    if check is not None:
+        check(suite_instruction(get_task(task).name, spec.language))
+    return cond
+
+
 def _collect(
     cfg: CollectConfig,
     policy: Any,
@@ -486,7 +508,6 @@ def _collect(
     from vlafail_rl.detectors import detectors, fail_members
     from vlafail_rl.envs import get_suite, get_task
     from vlafail_rl.policies import PolicyActor
-    from vlafail_rl.policies.interface import conditioning_of
 
     out = Path(cfg.out)
     c = policy
@@ -513,7 +534,9 @@ def _collect(
         "obs_mode": store_meta["obs_mode"],
         "live": detectors("live"),
         "fail_members": fail_members(),
-        "conditioning": conditioning_of(policy),
+        "conditioning": _checked_conditioning(
+            policy, store_meta["task"], cfg.suite, store_meta["obs_mode"]
+        ),
     }
     makers = [
         functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])

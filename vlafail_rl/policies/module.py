@@ -131,6 +131,13 @@ class FlowPolicyAdapter:
         c = self.module.config
         return Conditioning(c.state_dim) if c.vocabulary else None
 
+    def check_instruction(self, text: str) -> None:
+        """Raises ValueError (one line, naming it and the limit) if the policy's text encoder
+        cannot take ``text``; unknown words are fine (they become the unknown token)."""
+        if self.module.tokenizer is None:
+            raise ValueError("this policy reads no instruction (its vocabulary is empty)")
+        self.module.tokenizer.encode(text)
+
     # ------------------------------------------------------------------------ queries
     def _inputs(self, batch: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor | None]:
         obs = batch.get(self.observation_key).float()
