@@ -34,7 +34,7 @@ from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, 
 from vlafail_rl.training.config import MULTITASK_TASKS, MultiTaskConfig
 from vlafail_rl.training.data import ChunkWindows
 from vlafail_rl.training.evaluate import evaluate_success
-from vlafail_rl.training.trainer import _finish_loggers, _make_loggers, optimise
+from vlafail_rl.training.trainer import _make_loggers, finish_training, optimise
 
 __all__ = [
     "MULTITASK_TASKS",
@@ -211,16 +211,7 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
             "multitask": str(ckpt),
         }
         atomic_write_text(view / "summary.json", json.dumps(task_summary, indent=2) + "\n")
-    summary = {
-        **meta,
-        "checkpoint": str(ckpt),
-        "fingerprint": fingerprint,
-        "first_loss": history[0]["train/loss"],
-        "last_loss": history[-1]["train/loss"],
-    }
-    atomic_write_text(cfg.out / "summary.json", json.dumps(summary, indent=2) + "\n")
-    _finish_loggers(loggers, cfg, summary)
-    return summary
+    return finish_training(cfg, meta, ckpt, fingerprint, history, loggers)
 
 
 def _control_modes(cfg: MultiTaskConfig) -> list[tuple[str, str]]:

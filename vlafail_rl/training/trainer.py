@@ -330,7 +330,19 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         "image_size": ema.config.image_size,
     }
     ckpt = cfg.out / "checkpoint"
-    fingerprint = save_policy(ema, ckpt, meta)
+    return finish_training(cfg, meta, ckpt, save_policy(ema, ckpt, meta), history, loggers)
+
+
+def finish_training(
+    cfg: TrainConfig,
+    meta: dict[str, Any],
+    ckpt: Any,
+    fingerprint: str,
+    history: list[dict[str, float]],
+    loggers: list[Any],
+) -> dict[str, Any]:
+    """The run's summary (``meta``, the checkpoint, its fingerprint, the first and last
+    logged loss), written to ``<out>/summary.json`` and to the loggers, which it closes."""
     summary = {
         **meta,
         "checkpoint": str(ckpt),
