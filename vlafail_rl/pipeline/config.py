@@ -15,7 +15,7 @@ from typing import Any, Literal
 
 from vlafail_rl.data.config import ACC_STARTS
 from vlafail_rl.detectors.acc_config import ACCConfig
-from vlafail_rl.training.config import PolicyArch
+from vlafail_rl.training.config import MULTITASK_TASKS, PolicyArch
 
 __all__ = [
     "PRESETS",
@@ -405,7 +405,7 @@ PRESETS: dict[str, PipelineConfig] = {
     # rollouts: the calibration set is their successes (20 at 50% ID success). At least 100
     # demos per task (docs/policies.md trains on 100, StackCube 200).
     "multitask": PipelineConfig(
-        tasks=("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere"),
+        tasks=MULTITASK_TASKS,  # what `vlafail train-multitask` trains on
         run_dir=Path("runs/pipeline/multitask"),
         seeds=3,
         demos=DemoSettings(num=100, workers=2),
