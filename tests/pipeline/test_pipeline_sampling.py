@@ -46,20 +46,21 @@ def test_every_collection_gets_the_mode_and_a_changed_mode_reuses_nothing(tmp_pa
     seen: list[tuple[str, str]] = []
     inputs: dict[tuple[str, str], dict] = {}
 
-    def fake_collect(cfg, **_):
-        seen.append((cfg.suite, cfg.noise))
-        cfg.out.mkdir(parents=True, exist_ok=True)
-        (cfg.out / "episodes.txt").write_text(f"{cfg.suite} {cfg.noise}")
-        return cfg.out
+    def fake_collect(cfgs, **_):  # no simulator: what each collection was asked for
+        for cfg in cfgs:
+            seen.append((cfg.suite, cfg.noise))
+            cfg.out.mkdir(parents=True, exist_ok=True)
+            (cfg.out / "episodes.txt").write_text(f"{cfg.suite} {cfg.noise}")
+        return [cfg.out for cfg in cfgs]
 
-    monkeypatch.setattr("vlafail_rl.data.rollouts.collect_rollouts", fake_collect)
-    original = StageCache.run
+    monkeypatch.setattr("vlafail_rl.data.collecting.collect_suites", fake_collect)
+    original = StageCache._open
 
-    def recording_run(self, name, stage_inputs, make):
+    def recording_open(self, name, stage_inputs):
         inputs[(name, mode)] = dict(stage_inputs)
-        return original(self, name, stage_inputs, make)
+        return original(self, name, stage_inputs)
 
-    monkeypatch.setattr(StageCache, "run", recording_run)
+    monkeypatch.setattr(StageCache, "_open", recording_open)
     trained, llmd, vmin = _upstream()
     events: list[tuple[str, str]] = []
     keys: dict[str, list[str]] = {}

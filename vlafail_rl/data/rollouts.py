@@ -16,8 +16,6 @@ finished is lost or duplicated.
 
 from __future__ import annotations
 
-import functools
-import importlib.util
 import json
 import logging
 import re
@@ -29,8 +27,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from vlafail_rl._io import OutputLock, atomic_write, check_output_dir
-from vlafail_rl._progress import progress as progress_bar
+from vlafail_rl._io import atomic_write
 from vlafail_rl._seeds import collection_episode_seed
 
 __all__ = [
@@ -49,7 +46,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-from vlafail_rl.data.config import BACKENDS, RAY_INSTALL_HINT, CollectConfig  # noqa: E402
+from vlafail_rl.data.config import BACKENDS, CollectConfig  # noqa: E402
 from vlafail_rl.detectors.acc_config import ACCConfig  # noqa: E402
 
 _STEP_KEYS = {
@@ -91,89 +88,6 @@ class Episode:
     @property
     def failed(self) -> bool:
         return not self.success
-
-
-def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
-    from torchrl.envs import Compose
-
-    from vlafail_rl.calibration import ThresholdSet
-    from vlafail_rl.detectors import LiveContext, LLMDStatistics
-    from vlafail_rl.envs import ChunkConfig, make_env
-    from vlafail_rl.transforms import FailureMonitor
-
-    c = cfg_dict
-    env = make_env(
-        c["task"],
-        c["suite"],
-        chunk=ChunkConfig(c["H"], c["R"]),
-        seed_schedule=schedule,
-        end_on_success=c["protocol"] == "end-on-success",
-        obs_mode=c["obs_mode"],
-        render_backend="cpu" if c["obs_mode"] == "rgb" else "none",
-        conditioning=c.get("conditioning"),
-    )  # task and suite travel as specs: workers need not know the user's registrations
-    # The driver loads and checks the statistics and thresholds once and ships the objects,
-    # so workers (Ray nodes included) need no shared file system and read no file.
-    stats: LLMDStatistics = c["stats"]
-    stats.check_compatible(fingerprint=c["fingerprint"])
-    ctx = LiveContext(c["R"], c["H"], stats, acc=c["acc"])
-    # The live detectors travel with the config (a worker process has only the built-ins
-    # registered); FAIL's alarm follows them.
-    transforms = [d.live_transform(ctx) for d in c["live"]]
-    thresholds: ThresholdSet | None = c["thresholds"]
-    if thresholds is not None:
-        transforms.append(FailureMonitor(thresholds, detectors=c["fail_members"]))
-    return env.append_transform(Compose(*transforms))  # after the suite's perturbations
-
-
-def _ray_collector(
-    makers: list[functools.partial],
-    actor: Any,
-    queries: int,
-    total: int,
-    address: str | None,
-) -> Any:
-    """TorchRL's ``RayCollector``: one remote ``Collector`` per env maker, stepped in sync.
-
-    ``sync=True`` makes every worker collect exactly one episode (``queries`` frames) per
-    batch, like ``MultiSyncCollector``, so each worker uses up its own seed schedule and no
-    more (an async collector lets fast workers run ahead, past their schedule).
-    """
-    if importlib.util.find_spec("ray") is None:
-        raise ImportError(
-            f"backend='ray' needs Ray, which is not installed: {RAY_INSTALL_HINT} (or pip "
-            "install 'ray[default]>=2.9')"
-        )
-    from torchrl.collectors import Collector
-    from torchrl.collectors.distributed import RayCollector
-
-    w = len(makers)
-    # Ray prefixes every line a worker prints with the actor's repr (here the whole collector,
-    # many lines long): keep the workers' output in Ray's own logs (/tmp/ray/session_latest/
-    # logs) unless this logger is at DEBUG. Worker errors still reach the driver as exceptions.
-    init: dict[str, Any] = {"log_to_driver": logger.isEnabledFor(logging.DEBUG)}
-    if address is None:
-        init.update(num_cpus=w, include_dashboard=False)
-    else:
-        init["address"] = address
-    logger.info(
-        "Ray backend: %d workers on %s", w, "a local Ray instance" if address is None else address
-    )
-    collector = RayCollector(
-        makers,
-        actor,
-        collector_class=Collector,
-        collector_kwargs={"auto_register_policy_transforms": False},
-        frames_per_batch=w * queries,
-        total_frames=total,
-        sync=True,
-        ray_init_config=init,
-        remote_configs={"num_cpus": 1},
-    )
-    # Every actor got a pickled copy of the policy; one explicit sync through TorchRL's weight
-    # scheme makes it the driver's weights by construction (and is what RayCollector expects).
-    collector.update_policy_weights_(actor)
-    return collector
 
 
 _EPISODE_FILE = re.compile(r"ep_(\d{6,})\.safetensors")
@@ -235,41 +149,16 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     statistics must belong to the checkpoint (fingerprint, prior-noise seed, feature shape)
     and the thresholds to the checkpoint, the statistics and the ACC settings. A resumed
     collection must have been started with the same settings: a difference is an error that
-    names it, and nothing stored is touched.
+    names it, and nothing stored is touched. Several collections of one policy run through
+    one collector with :func:`~vlafail_rl.data.collecting.collect_suites`.
 
     Raises:
         ValueError: naming the file or setting, for any mismatch or bad input.
         OutputBusyError: if another process writes ``cfg.out``.
     """
-    from vlafail_rl.envs import get_suite, get_task
-    from vlafail_rl.policies import check_env_inputs, load_chunked_policy
+    from vlafail_rl.data.collecting import collect_suites
 
-    out = check_output_dir(cfg.out, "--out")
-    spec = get_task(cfg.task)
-
-    policy, meta = load_chunked_policy(cfg.ckpt)
-    obs_mode, image_size = check_env_inputs(policy, cfg.obs_mode, cfg.image_size, cfg.ckpt)
-    get_suite(cfg.task, cfg.suite, obs_mode)  # visual suites need an image policy
-    executed_for(cfg, policy)
-    acc = resolve_acc(cfg, policy)
-    c = policy
-    stats, thresholds = _load_detector_inputs(cfg, policy, meta["fingerprint"], acc)
-    store_meta = collection_meta(cfg, spec.name, c, meta, stats, acc)
-    store_meta.update(obs_mode=obs_mode, image_size=str(image_size))
-    if thresholds is not None:
-        store_meta["thresholds"] = thresholds.digest()
-    with OutputLock(out, f"vlafail collect {spec.name}/{cfg.suite}"):
-        (out / "episodes").mkdir(parents=True, exist_ok=True)
-        for stale in (out / "episodes").glob(".ep_*.tmp"):  # left by a killed writer
-            stale.unlink()
-        _check_same_collection(out, store_meta)
-        todo = [i for i in range(cfg.episodes) if i not in episode_files(out)]
-        if todo:
-            _check_resources(cfg, policy, store_meta, len(todo))
-            _collect(
-                cfg, policy, acc, stats, thresholds, meta["fingerprint"], store_meta, todo, progress
-            )
-    return out
+    return collect_suites([cfg], progress)[0]
 
 
 def resolve_acc(cfg: CollectConfig, policy: Any) -> ACCConfig:
@@ -492,171 +381,6 @@ def _checked_conditioning(policy: Any, task: str, suite: str, obs_mode: str) -> 
     if check is not None:
         check(suite_instruction(get_task(task).name, spec.language))
     return cond
-
-
-def _collect(
-    cfg: CollectConfig,
-    policy: Any,
-    acc: ACCConfig,
-    stats: Any,
-    thresholds: Any,
-    fingerprint: str,
-    store_meta: dict[str, str],
-    todo: list[int],
-    progress: bool,
-) -> None:
-    from vlafail_rl.detectors import detectors, fail_members
-    from vlafail_rl.envs import get_suite, get_task
-    from vlafail_rl.policies import PolicyActor
-
-    out = Path(cfg.out)
-    c = policy
-    queries = int(store_meta["horizon_queries"])
-    w = min(cfg.workers, len(todo))
-    per_worker = -(-len(todo) // w)
-    # Pad every worker to the same count (sync collectors step all workers alike); padded
-    # slots run episodes past the request, which are not stored: a collection holds exactly
-    # the requested episodes.
-    extra = iter(range(cfg.episodes, cfg.episodes + w * per_worker))
-    slots = todo + [next(extra) for _ in range(w * per_worker - len(todo))]
-    assignment = [slots[k::w] for k in range(w)]
-    seed_to_index = {episode_seed(cfg.seed, i): i for i in slots}
-    env_cfg: dict[str, Any] = {
-        "task": get_task(store_meta["task"]),
-        "suite": get_suite(store_meta["task"], cfg.suite, store_meta["obs_mode"]),
-        "H": c.chunk_length,
-        "R": acc.executed,
-        "stats": stats,
-        "fingerprint": fingerprint,
-        "thresholds": thresholds,
-        "acc": acc,
-        "protocol": cfg.protocol,
-        "obs_mode": store_meta["obs_mode"],
-        "live": detectors("live"),
-        "fail_members": fail_members(),
-        "conditioning": _checked_conditioning(
-            policy, store_meta["task"], cfg.suite, store_meta["obs_mode"]
-        ),
-    }
-    makers = [
-        functools.partial(_make_env, env_cfg, [episode_seed(cfg.seed, i) for i in a])
-        for a in assignment
-    ]
-    actor = PolicyActor(policy, noise=cfg.noise)
-    # Episodes have at most `queries` frames (exactly that at a fixed horizon, where each
-    # batch holds one whole episode per worker), so `total` frames let every worker finish
-    # its `per_worker` episodes; with end-on-success the loop stops as soon as all are stored.
-    total = w * per_worker * queries
-    quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
-    from vlafail_rl.data.collectors import close_collector, workers_without_sigint
-
-    bar = progress_bar(
-        total=len(todo),
-        desc=f"collect {store_meta['task']}/{cfg.suite}",
-        unit="ep",
-        enabled=progress,
-    )
-    wanted = set(todo)
-    splitter = _EpisodeSplitter(w, queries)
-    collector = None
-    try:
-        with workers_without_sigint():  # Ctrl-C reaches this process only
-            collector = _make_collector(cfg, makers, actor, queries, total, w, quiet)
-        for batch in collector:
-            for traj in splitter.episodes(batch):
-                index = seed_to_index.get(int(traj.get("episode_seed").reshape(-1)[0]))
-                if index in wanted:
-                    _write_episode(out, index, traj, store_meta)
-                    wanted.discard(index)
-                    bar.update(1)
-            if not wanted:
-                break
-    finally:
-        if collector is not None:
-            close_collector(collector)  # also its weight-sync schemes: see data/collectors.py
-        bar.close()
-    if wanted:
-        raise RuntimeError(
-            f"the collector stopped before episodes {sorted(wanted)} were complete; this is a bug"
-        )
-
-
-def _make_collector(
-    cfg: CollectConfig,
-    makers: list[Any],
-    actor: Any,
-    queries: int,
-    total: int,
-    w: int,
-    quiet: dict[str, Any],
-) -> Any:
-    """The collector of ``w`` workers (``Collector``, ``MultiSyncCollector`` or Ray)."""
-    from torchrl.collectors import Collector, MultiSyncCollector
-
-    if cfg.backend == "ray":
-        return _ray_collector(makers, actor, queries, total, cfg.ray_address)
-    elif w == 1:
-        return Collector(makers[0], actor, frames_per_batch=queries, total_frames=total, **quiet)
-    else:
-        import multiprocessing as mp
-
-        from torchrl.weight_update import SharedMemWeightSyncScheme
-
-        if mp.get_start_method(allow_none=True) == "fork":
-            # TorchRL follows the process-wide start method. Forked workers of a process
-            # that has rendered (an RGB trainer's evaluation) hang at start-up in the
-            # renderer, so start them fresh, as TorchRL does by default.
-            logger.info("collection workers: multiprocessing start method fork -> spawn")
-            mp.set_start_method("spawn", force=True)
-
-        # The policy never changes during collection; atomic=True (TorchRL's coming default)
-        # gives each worker its own copy of the weights and silences the FutureWarning.
-        return MultiSyncCollector(
-            makers,
-            actor,
-            frames_per_batch=w * queries,
-            total_frames=total,
-            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)},
-            **quiet,
-        )
-
-
-class _EpisodeSplitter:
-    """Whole episodes from a collector's batches, whatever their lengths.
-
-    A batch holds ``frames`` consecutive steps of each of ``workers`` envs (``[W, frames]``,
-    or ``[W * frames]`` concatenated); an episode ends at a step whose ``("next", "done")``
-    is set and may continue into the next batch, so each worker's unfinished tail is kept
-    until its end arrives.
-    """
-
-    def __init__(self, workers: int, frames: int) -> None:
-        self.workers = workers
-        self.frames = frames
-        self._tails: list[Any] = [None] * workers
-
-    def episodes(self, batch: Any) -> list[Any]:
-        from tensordict import TensorDictBase
-
-        rows = batch.reshape(self.workers, -1) if batch.ndim == 1 else batch
-        if rows.shape[0] != self.workers:
-            raise RuntimeError(f"a batch of shape {tuple(batch.shape)} for {self.workers} workers")
-        out = []
-        for w, row in enumerate(rows.unbind(0)):
-            tail: TensorDictBase | None = self._tails[w]
-            if tail is not None:
-                row = torch.cat([tail, row], 0)
-            ends = row.get(("next", "done")).reshape(row.shape[0], -1)[:, 0].nonzero().flatten()
-            start = 0
-            for end in ends.tolist():
-                traj = row[start : end + 1]
-                seeds = traj.get("episode_seed").reshape(-1)
-                if not bool((seeds == seeds[0]).all()) or traj.shape[0] > self.frames:
-                    raise RuntimeError("a collected trajectory is not one episode; this is a bug")
-                out.append(traj)
-                start = end + 1
-            self._tails[w] = row[start:] if start < row.shape[0] else None
-        return out
 
 
 _SAME_COLLECTION = (

@@ -39,7 +39,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -288,6 +288,16 @@ def _remove_own(d: Path, own: list[str]) -> tuple[int, int]:
     return removed, kept
 
 
+@dataclass(frozen=True)
+class _Opened:
+    """A stage started by :meth:`StageCache._open`: its folder, record and preexisting files."""
+
+    name: str
+    dir: Path
+    record: dict[str, Any]
+    preexisting: list[str]
+
+
 @dataclass
 class StageCache:
     """Runs named stages under ``root``, skipping those whose inputs are unchanged.
@@ -357,6 +367,43 @@ class StageCache:
                 predates the record of the stage's files while its inputs changed (nothing
                 is deleted then).
         """
+        return self.run_together([(name, inputs)], lambda dirs: [fn(dirs[0])])[0]
+
+    def run_together(
+        self,
+        stages: Sequence[tuple[str, dict[str, Any]]],
+        fn: Callable[[list[Path]], list[dict[str, Any]]],
+        weights: Sequence[float] | None = None,
+    ) -> list[dict[str, Any]]:
+        """Stages computed by one call: each is cached as :meth:`run` caches it (its own
+        folder, inputs, files and key), and those to (re)compute are computed together by
+        ``fn(dirs)``, which returns their results in the order of ``dirs``.
+
+        Each computed stage records its share of the call's time (by ``weights``, e.g. its
+        episodes; equal shares without), the whole time and the stages it ran with.
+
+        Raises:
+            ValueError: as :meth:`run`, or if ``fn`` returns another number of results.
+        """
+        opened = [self._open(name, inputs) for name, inputs in stages]
+        todo = [k for k, o in enumerate(opened) if isinstance(o, _Opened)]
+        if todo:
+            start = time.perf_counter()
+            results = fn([opened[k].dir for k in todo])  # type: ignore[union-attr]
+            seconds = time.perf_counter() - start
+            if len(results) != len(todo):
+                raise ValueError(
+                    f"{len(todo)} stages computed together gave {len(results)} results"
+                )
+            w = [1.0 if weights is None else float(weights[k]) for k in todo]
+            together = [stages[k][0] for k in todo] if len(todo) > 1 else None
+            for k, result, share in zip(todo, results, w, strict=True):
+                part = seconds * share / (sum(w) or 1.0)
+                opened[k] = self._close(opened[k], result, part, together, seconds)  # type: ignore[arg-type]
+        return opened  # type: ignore[return-value]
+
+    def _open(self, name: str, inputs: dict[str, Any]) -> dict[str, Any] | _Opened:
+        """A cached stage's result, or the stage started (its record marked unfinished)."""
         d = check_output_dir(self.stage_dir(name), f"the folder of stage {name}")
         marker = d / STAGE_FILE
         key = digest(inputs)
@@ -401,19 +448,33 @@ class StageCache:
         record = {"version": STAGE_VERSION, "key": key, "inputs": inputs}
         start_doc = {**record, "done": False, "preexisting": preexisting}
         atomic_write_text(marker, json.dumps(start_doc, indent=2, default=str))
-        start = time.perf_counter()
-        result = fn(d)
-        seconds = time.perf_counter() - start
+        return _Opened(name, d, record, preexisting)
+
+    def _close(
+        self,
+        o: _Opened,
+        result: dict[str, Any],
+        seconds: float,
+        together: list[str] | None = None,
+        together_seconds: float | None = None,
+    ) -> dict[str, Any]:
+        """Records a started stage as done with ``result``; returns the result as read back."""
+        d, marker, preexisting = o.dir, o.dir / STAGE_FILE, o.preexisting
         files = sorted(_entries(d) - set(preexisting))
         hashes = output_files(d, files)
         outputs = digest(hashes)
-        result = {**result, "key": _chained_key(key, outputs)}
+        result = {**result, "key": _chained_key(o.record["key"], outputs)}
         pointers: list[_Pointer] = []
         stored = _store(result, os.path.abspath(self.root), [], pointers)
         done_doc = {
-            **record,
+            **o.record,
             "done": True,
             "seconds": seconds,
+            **(
+                {}
+                if together is None
+                else {"together": together, "together_seconds": together_seconds}
+            ),
             "result": stored,
             "relative_paths": pointers,
             "preexisting": preexisting,
@@ -423,6 +484,15 @@ class StageCache:
         }
         text = json.dumps(done_doc, indent=2, default=str)
         atomic_write_text(marker, text)
-        logger.info("stage %s: done in %.1f s", name, seconds)
+        if together is None:
+            logger.info("stage %s: done in %.1f s", o.name, seconds)
+        else:
+            logger.info(
+                "stage %s: done (%.1f s of %.1f s with %s)",
+                o.name,
+                seconds,
+                together_seconds,
+                ", ".join(n for n in together if n != o.name),
+            )
         result = _resolve(json.loads(text), Path(self.root), marker)
-        return self._notify(name, "ran", seconds, result)
+        return self._notify(o.name, "ran", seconds, result)

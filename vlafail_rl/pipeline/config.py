@@ -240,6 +240,11 @@ class BaselineSettings:
     """Policy samples per step (the paper: 32)."""
     ace_alpha: float = 0.1
     """ACE's grid cell-size factor."""
+    workers: int = 1
+    """Processes replaying the stored episodes, each on one torch thread (1: in this process,
+    on torch's threads). The scores do not depend on it: each episode's replay draws from its
+    own seed. Small replay matmuls scale poorly over threads, so one process per core is
+    faster than one process on every core (``python -m benchmarks.bench_replay``)."""
 
     def __post_init__(self) -> None:
         from vlafail_rl.detectors.registry import detector_names
@@ -250,6 +255,7 @@ class BaselineSettings:
             raise ValueError(
                 f"unknown baselines.detectors {unknown}; valid: {', '.join(valid)} (or none)"
             )
+        _positive("baselines", workers=self.workers)
         if self.samples < 2 and self.detectors:
             raise ValueError(f"baselines.samples must be >= 2, got {self.samples}")
 

@@ -1,5 +1,6 @@
 """Stages ``rollouts-calibration`` and ``rollouts-test-<suite>`` (``-R<r>`` for another R):
-:func:`_collect_stage`, run for a task's suites by :class:`_Rollouts`."""
+:func:`_collect_stages`, run for a task's suites by :class:`_Rollouts` (the test suites'
+stages collected together, through one set of workers)."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.results import AccVmin, Collection, LLMDFits, Thresholds, Trained
 
-__all__ = ["_Rollouts", "_collect_stage", "_suites"]
+__all__ = ["_Rollouts", "_collect_stage", "_collect_stages", "_suites"]
 
 
 def _suites(cfg: PipelineConfig, task: str, language: bool = False) -> list[str]:
@@ -56,20 +57,11 @@ class _Collect:
     executed: int | None = None
 
 
-def _collect_stage(
-    cfg: PipelineConfig,
-    task: str,
-    what: _Collect,
-    trained: Trained,
-    llmd: LLMDFits,
-    vmin: AccVmin,
-    cache: StageCache,
-) -> Collection:
-    """Cached: ``what.episodes`` scored rollouts of ``what.suite``, with ACC's settings of
-    the run (its ``"demos"`` v_min resolved) at R = ``what.executed`` (None: the policy's)."""
-    from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
-
-    inputs = {
+def _collect_inputs(
+    cfg: PipelineConfig, task: str, what: _Collect, trained: Trained, llmd: LLMDFits, vmin: AccVmin
+) -> dict[str, Any]:
+    """A collection stage's cache inputs."""
+    return {
         "task": task,
         "suite": what.suite,
         "episodes": what.episodes,
@@ -85,13 +77,33 @@ def _collect_stage(
         **({} if cfg.collect.noise == "fixed" else {"noise": cfg.collect.noise}),
     }
 
-    def make(d: Path) -> dict[str, Any]:
+
+def _collect_stages(
+    cfg: PipelineConfig,
+    task: str,
+    whats: list[_Collect],
+    trained: Trained,
+    llmd: LLMDFits,
+    vmin: AccVmin,
+    cache: StageCache,
+) -> list[Collection]:
+    """Cached: each ``what.episodes`` scored rollouts of ``what.suite``, with ACC's settings
+    of the run (its ``"demos"`` v_min resolved) at R = ``what.executed`` (None: the
+    policy's). The stages to (re)compute are collected together, through one set of workers
+    (:func:`~vlafail_rl.data.collecting.collect_suites`); each keeps its own folder and key."""
+    stages = [(w.name, _collect_inputs(cfg, task, w, trained, llmd, vmin)) for w in whats]
+    by_dir = {cache.stage_dir(w.name): w for w in whats}
+
+    def make(dirs: list[Path]) -> list[dict[str, Any]]:
+        from vlafail_rl.data.collecting import collect_suites
+        from vlafail_rl.data.rollouts import CollectConfig
         from vlafail_rl.policies import load_chunked_policy
 
-        r = what.executed
+        chosen = [by_dir[d] for d in dirs]
+        r = chosen[0].executed
         if r is None:  # the policy's own R: ACC's settings are resolved at it
             r = load_chunked_policy(trained.checkpoint)[0].executed
-        collect_rollouts(
+        configs = [
             CollectConfig(
                 ckpt=Path(trained.checkpoint),
                 stats=Path(llmd.seed(0).path),
@@ -108,10 +120,26 @@ def _collect_stage(
                 executed=what.executed,
                 noise=cfg.collect.noise,
             )
-        )
-        return {"path": str(d), "suite": what.suite}
+            for what, d in zip(chosen, dirs, strict=True)
+        ]
+        collect_suites(configs)
+        return [{"path": str(d), "suite": w.suite} for w, d in zip(chosen, dirs, strict=True)]
 
-    return Collection.from_record(cache.run(what.name, inputs, make))
+    records = cache.run_together(stages, make, weights=[w.episodes for w in whats])
+    return [Collection.from_record(r) for r in records]
+
+
+def _collect_stage(
+    cfg: PipelineConfig,
+    task: str,
+    what: _Collect,
+    trained: Trained,
+    llmd: LLMDFits,
+    vmin: AccVmin,
+    cache: StageCache,
+) -> Collection:
+    """Cached: one collection stage (:func:`_collect_stages` of one)."""
+    return _collect_stages(cfg, task, [what], trained, llmd, vmin, cache)[0]
 
 
 @dataclass
@@ -127,26 +155,28 @@ class _Rollouts:
     vmin: AccVmin
     cache: StageCache
 
-    def _stage(self, what: _Collect) -> Collection:
+    def _named(self, what: _Collect) -> _Collect:
         if what.executed is not None:
             what = replace(what, name=f"{what.name}-R{what.executed}")
-        return _collect_stage(
-            self.cfg, self.task, what, self.trained, self.llmd, self.vmin, self.cache
-        )
+        return what
 
     def calibration(self, executed: int | None = None) -> Collection:
         c = self.cfg
         seed = PipelineSeeds(c.seed).calibration()
         episodes = c.collect.calibration_rollouts
-        return self._stage(_Collect("rollouts-calibration", "id", episodes, seed, None, executed))
+        what = _Collect("rollouts-calibration", "id", episodes, seed, None, executed)
+        return _collect_stage(
+            c, self.task, self._named(what), self.trained, self.llmd, self.vmin, self.cache
+        )
 
     def tests(
         self, thresholds: Thresholds | None = None, executed: int | None = None
     ) -> list[Collection]:
+        """The test suites' stages, those to (re)compute collected together."""
         c = self.cfg
         seeds = PipelineSeeds(c.seed)
-        return [
-            self._stage(
+        whats = [
+            self._named(
                 _Collect(
                     f"rollouts-test-{suite}",
                     suite,
@@ -158,6 +188,7 @@ class _Rollouts:
             )
             for suite in self._test_suites()
         ]
+        return _collect_stages(c, self.task, whats, self.trained, self.llmd, self.vmin, self.cache)
 
     def _test_suites(self) -> list[str]:
         if self.cfg.collect.suites:  # named: no need to look at the policy
