@@ -328,7 +328,9 @@ def test_replay_workers_give_the_same_scores_bit_for_bit_and_rerun_nothing(first
         shutil.rmtree(copy / "PushCube" / f"scores-seed{k}")
     again = run_pipeline(replace(two, run_dir=copy))
     ran = {n.split("/")[-1] for n, ev in again["events"] if ev == "ran"}
-    assert ran == {f"scores-seed{k}" for k in range(cfg.seeds)}
+    # the same score files, so evaluate's key is unchanged and it is skipped; the report
+    # reruns (it shows the stages' new times)
+    assert ran == {f"scores-seed{k}" for k in range(cfg.seeds)} | {"report"}
     for k in range(cfg.seeds):
         name = Path("PushCube") / f"scores-seed{k}" / "scores.safetensors"
         one, many = load_file(cfg.run_dir / name), load_file(copy / name)

@@ -184,6 +184,39 @@ def test_a_dead_slow_or_vanished_server_is_named(served):
             slow.llmd_features(_batch(1))
 
 
+def test_an_instruction_conditioned_policy_is_served_with_its_conditioning(tmp_path):
+    from vlafail_rl.policies.text import INSTRUCTION_BYTES, Conditioning
+
+    cfg = FlowPolicyConfig(
+        obs_dim=4 + INSTRUCTION_BYTES, action_dim=2, width=16, depth=1, heads=2,
+        chunk_length=4, executed=2, vocabulary=("cube", "pick", "the"), max_words=5,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(20, 4), torch.randn(20, 2))).eval()
+    save_policy(policy, tmp_path / "ckpt")
+    local, meta = load_chunked_policy(tmp_path / "ckpt")
+    assert local.conditioning == Conditioning(4)
+    obs = Conditioning(4).observation(torch.randn(2, 4), "pick the cube")
+    b = TensorDict({"observation": obs}, [2])
+    with PolicyServer(local, meta) as server:
+        remote = RemotePolicy(server.url, server.token)
+        # the client's envs append the instruction the server's text encoder reads
+        assert remote.conditioning == local.conditioning
+        assert torch.equal(remote.llmd_features(b), local.llmd_features(b))
+        remote.close()
+    with PolicyServer(load_chunked_policy(_plain(tmp_path))[0], meta) as server:
+        remote = RemotePolicy(server.url, server.token)
+        assert remote.conditioning is None
+        remote.close()
+
+
+def _plain(tmp_path):
+    cfg = FlowPolicyConfig(obs_dim=12, action_dim=4, width=16, depth=1, heads=2)
+    path = tmp_path / "plain"
+    save_policy(FlowPolicy(cfg, Normalizer.fit(torch.randn(8, 12), torch.randn(8, 4))), path)
+    return path
+
+
 def test_a_restarted_server_with_another_checkpoint_is_refused(served, tmp_path):
     policy, meta = served
     with PolicyServer(policy, meta) as server:

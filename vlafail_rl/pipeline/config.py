@@ -376,6 +376,7 @@ PRESETS: dict[str, PipelineConfig] = {
             calibration_rollouts=30, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
         calibration=CalibrationSettings(sizes=(20,)),
+        baselines=BaselineSettings(workers=2),
     ),
     # Image observations: the quick run with camera images (64 x 64 from the 128 x 128
     # camera), on a subset of suites covering physical, visual, camera and background shifts.
@@ -391,6 +392,7 @@ PRESETS: dict[str, PipelineConfig] = {
             suites=("id", "layout", "heavy", "recolor", "dim", "camera-orbit", "table-color"),
         ),
         calibration=CalibrationSettings(sizes=(20,)),
+        baselines=BaselineSettings(workers=2),
     ),
     # The image benchmark: rgb-quick's demos and training (so its PickCube stages are
     # reusable) on PickCube and the contact-rich PushCube, every suite of each task with
@@ -404,6 +406,7 @@ PRESETS: dict[str, PipelineConfig] = {
         train=TrainSettings(steps=2500, eval_episodes=10),
         collect=CollectSettings(calibration_rollouts=60, test_episodes=10, workers=2),
         calibration=CalibrationSettings(sizes=(20,)),
+        baselines=BaselineSettings(workers=2),
     ),
     # One instruction-conditioned policy for five tasks (docs/results-multitask.md): trained
     # outside the pipeline (`vlafail train-multitask`) and given with --ckpt-root and
@@ -419,6 +422,7 @@ PRESETS: dict[str, PipelineConfig] = {
             calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
         calibration=CalibrationSettings(sizes=(20,)),
+        baselines=BaselineSettings(workers=2),
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.
     "default": PipelineConfig(
@@ -448,6 +452,7 @@ PRESETS: dict[str, PipelineConfig] = {
             families=STATE_PRESET_FAMILIES,
         ),
         calibration=CalibrationSettings(sizes=(20, 100)),
+        baselines=BaselineSettings(workers=2),
     ),
 }
 

@@ -23,6 +23,7 @@ from tensordict import TensorDictBase
 
 from vlafail_rl import __version__
 from vlafail_rl.policies.interface import OPTIONAL_CAPABILITIES
+from vlafail_rl.policies.text import Conditioning
 from vlafail_rl.policies.wire import PROTOCOL, WireError, decode, encode
 
 __all__ = ["PolicyServerError", "RemotePolicy", "load_remote"]
@@ -68,6 +69,12 @@ class RemotePolicy:
         for extra in ("image_size", "obs_dim"):
             if extra in spec:
                 setattr(self, extra, int(spec[extra]))
+        # an instruction-conditioned policy's observation layout (the collection's envs then
+        # append the instruction); its text encoder stays on the server, which refuses an
+        # instruction it cannot take
+        self.conditioning: Conditioning | None = None
+        if spec.get("conditioning") is not None:
+            self.conditioning = Conditioning(**spec["conditioning"])
         for name in OPTIONAL_CAPABILITIES:
             if name not in self.capabilities:
                 setattr(self, name, None)  # has_capability(self, name) is then False

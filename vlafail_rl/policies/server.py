@@ -28,7 +28,7 @@ import secrets
 import socket
 import threading
 from concurrent.futures import Future
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -71,6 +71,11 @@ def policy_spec(policy: ChunkedPolicy) -> dict[str, Any]:
         value = getattr(policy, extra, None)
         if isinstance(value, int) and not isinstance(value, bool):
             spec[extra] = value
+    from vlafail_rl.policies.interface import conditioning_of
+
+    cond = conditioning_of(policy)
+    if cond is not None:  # an instruction-conditioned policy: the client's envs carry it
+        spec["conditioning"] = asdict(cond)
     return spec
 
 

@@ -120,8 +120,11 @@ def _score_episodes(
     """Every score of ``episodes`` (the ``k``-th replayed from seed ``k``'s stream), in
     order: in this process, or over ``baselines.workers`` processes of one torch thread
     each, which replay what they are sent and return the scores (the same values)."""
+    import os
+
     desc = f"scores seed {job.seed}"
-    w = min(job.cfg.baselines.workers, len(episodes))
+    # more processes than cores only slow the replay down (the scores are the same)
+    w = min(job.cfg.baselines.workers, len(episodes), os.cpu_count() or 1)
     if w <= 1 or not job.cfg.baselines.detectors:
         scorer = job.scorer(calib_eps)
         return [
