@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from torchrl.envs import Compose, EnvBase, TransformedEnv
 
+from benchmarks._policy import save_with_stats
 from vlafail_rl.calibration import calibrate
 from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts
 from vlafail_rl.detectors import LLMDStatistics, ace_cell_size
@@ -39,7 +40,6 @@ from vlafail_rl.policies import (
     FlowPolicyActor,
     FlowPolicyConfig,
     Normalizer,
-    save_policy,
 )
 from vlafail_rl.transforms import (
     ACCScore,
@@ -131,11 +131,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        fp = save_policy(policy, root / "ckpt")
-        stats_fp = LLMDStatistics.fit(
-            [policy.last_layer_features(torch.randn(2048, 42))], checkpoint_fingerprint=fp
-        )
-        stats_fp.save(root / "stats.safetensors")
+        save_with_stats(policy, root)
         runs = [("process", 1), ("process", 2)]
         if importlib.util.find_spec("ray") is not None:
             runs.append(("ray", 2))

@@ -28,21 +28,16 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
-
+from benchmarks._policy import random_policy, save_with_stats
 from benchmarks._timing import machine_line
 from vlafail_rl._seeds import PipelineSeeds
 from vlafail_rl.data.collecting import collect_suites
 from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, episode_seed
-from vlafail_rl.detectors import LLMDStatistics
 from vlafail_rl.envs import SUITES, ChunkConfig, list_suites, make_env
 from vlafail_rl.pipeline.config import STATE_PRESET_FAMILIES
 from vlafail_rl.policies import (
     FlowPolicy,
     FlowPolicyActor,
-    FlowPolicyConfig,
-    Normalizer,
-    save_policy,
 )
 
 TASK = "PickCube"
@@ -78,24 +73,18 @@ def raw(policy: FlowPolicy, configs: list[CollectConfig]) -> float:
 def main(episodes: int = 10, workers: int = 2) -> None:
     logging.basicConfig(level=logging.WARNING)
     print(f"machine: {machine_line()}", flush=True)
-    torch.manual_seed(0)
-    cfg = FlowPolicyConfig(obs_dim=42, action_dim=4)
-    policy = FlowPolicy(cfg, Normalizer.fit(torch.randn(256, 42), torch.randn(256, 4) * 0.3)).eval()
+    policy = random_policy()
     names = suites()
     seeds = PipelineSeeds(0)
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        fp = save_policy(policy, root / "ckpt")
-        stats = LLMDStatistics.fit(
-            [policy.last_layer_features(torch.randn(2048, 42))], checkpoint_fingerprint=fp
-        )
-        stats.save(root / "stats.safetensors")
+        ckpt, stats = save_with_stats(policy, root)
 
         def configs(tag: str) -> list[CollectConfig]:
             return [
                 CollectConfig(
-                    ckpt=root / "ckpt",
-                    stats=root / "stats.safetensors",
+                    ckpt=ckpt,
+                    stats=stats,
                     task=TASK,
                     suite=s,
                     episodes=episodes,
