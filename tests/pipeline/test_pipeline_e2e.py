@@ -15,8 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file
 
 from vlafail_rl.calibration import ThresholdSet, calibrate
 from vlafail_rl.data.rollouts import load_rollouts
@@ -315,31 +313,6 @@ def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
     assert ran == {"scores-seed0", "scores-seed1", "evaluate", "report"}
     back = run_pipeline(cfg)  # the original inputs again: recomputed, cache keys restored
     assert {n.split("/")[-1] for n, ev in back["events"] if ev == "ran"} == ran
-
-
-def test_replay_workers_give_the_same_scores_bit_for_bit_and_rerun_nothing(first, tmp_path):
-    cfg, _ = first
-    two = replace(cfg, baselines=replace(cfg.baselines, workers=2))
-    # a speed setting: not in any cache key
-    assert all(ev == "skipped" for _, ev in run_pipeline(two)["events"])
-    copy = tmp_path / "rescored"
-    shutil.copytree(cfg.run_dir, copy)
-    for k in range(cfg.seeds):
-        shutil.rmtree(copy / "PushCube" / f"scores-seed{k}")
-    again = run_pipeline(replace(two, run_dir=copy))
-    ran = {n.split("/")[-1] for n, ev in again["events"] if ev == "ran"}
-    # the same score files, so evaluate's key is unchanged and it is skipped; the report
-    # reruns (it shows the stages' new times)
-    assert ran == {f"scores-seed{k}" for k in range(cfg.seeds)} | {"report"}
-    for k in range(cfg.seeds):
-        name = Path("PushCube") / f"scores-seed{k}" / "scores.safetensors"
-        one, many = load_file(cfg.run_dir / name), load_file(copy / name)
-        assert one.keys() == many.keys()
-        assert {"0/ace", "0/stac", "0/diff"} <= set(one)  # the replayed baselines
-        for key in one:
-            assert torch.equal(one[key], many[key]), (k, key)
-        with safe_open(cfg.run_dir / name, "pt") as a, safe_open(copy / name, "pt") as b:
-            assert a.metadata() == b.metadata()
 
 
 def test_benchmark_script_publishes_the_cached_report(first, tmp_path):

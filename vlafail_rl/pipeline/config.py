@@ -240,11 +240,6 @@ class BaselineSettings:
     """Policy samples per step (the paper: 32)."""
     ace_alpha: float = 0.1
     """ACE's grid cell-size factor."""
-    workers: int = 1
-    """Processes replaying the stored episodes, each on one torch thread (1: in this process,
-    on torch's threads). The scores do not depend on it: each episode's replay draws from its
-    own seed. Small replay matmuls scale poorly over threads, so one process per core is
-    faster than one process on every core (``python -m benchmarks.bench_replay``)."""
 
     def __post_init__(self) -> None:
         from vlafail_rl.detectors.registry import detector_names
@@ -255,7 +250,6 @@ class BaselineSettings:
             raise ValueError(
                 f"unknown baselines.detectors {unknown}; valid: {', '.join(valid)} (or none)"
             )
-        _positive("baselines", workers=self.workers)
         if self.samples < 2 and self.detectors:
             raise ValueError(f"baselines.samples must be >= 2, got {self.samples}")
 
@@ -376,7 +370,6 @@ PRESETS: dict[str, PipelineConfig] = {
             calibration_rollouts=30, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
         calibration=CalibrationSettings(sizes=(20,)),
-        baselines=BaselineSettings(workers=2),
     ),
     # Image observations: the quick run with camera images (64 x 64 from the 128 x 128
     # camera), on a subset of suites covering physical, visual, camera and background shifts.
@@ -392,7 +385,6 @@ PRESETS: dict[str, PipelineConfig] = {
             suites=("id", "layout", "heavy", "recolor", "dim", "camera-orbit", "table-color"),
         ),
         calibration=CalibrationSettings(sizes=(20,)),
-        baselines=BaselineSettings(workers=2),
     ),
     # The image benchmark: rgb-quick's demos and training (so its PickCube stages are
     # reusable) on PickCube and the contact-rich PushCube, every suite of each task with
@@ -406,7 +398,6 @@ PRESETS: dict[str, PipelineConfig] = {
         train=TrainSettings(steps=2500, eval_episodes=10),
         collect=CollectSettings(calibration_rollouts=60, test_episodes=10, workers=2),
         calibration=CalibrationSettings(sizes=(20,)),
-        baselines=BaselineSettings(workers=2),
     ),
     # One instruction-conditioned policy for five tasks (docs/results-multitask.md): trained
     # outside the pipeline (`vlafail train-multitask`) and given with --ckpt-root and
@@ -422,7 +413,6 @@ PRESETS: dict[str, PipelineConfig] = {
             calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
         calibration=CalibrationSettings(sizes=(20,)),
-        baselines=BaselineSettings(workers=2),
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.
     "default": PipelineConfig(
@@ -452,7 +442,6 @@ PRESETS: dict[str, PipelineConfig] = {
             families=STATE_PRESET_FAMILIES,
         ),
         calibration=CalibrationSettings(sizes=(20, 100)),
-        baselines=BaselineSettings(workers=2),
     ),
 }
 

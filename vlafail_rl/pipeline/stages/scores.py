@@ -87,102 +87,17 @@ def _scores_stage(
         splits = [("calibration", e) for e in calib_eps]
         for t in tests:
             splits += [("test", e) for e in load_rollouts(t.path)]
-        job = _ScoringJob(cfg, seed, trained, llmd, vmin, inputs)
-        per_episode = _score_episodes(job, calib_eps, [e for _, e in splits])
-        meta = [_episode_meta(split, e) for split, e in splits]
+        scorer = _Scorer.load(cfg, seed, trained, llmd, vmin, inputs, calib_eps)
+        per_episode: list[dict[str, torch.Tensor]] = []
+        meta: list[dict[str, Any]] = []
+        for k, (split, e) in enumerate(progress_bar(splits, desc=f"scores seed {seed}", unit="ep")):
+            per_episode.append(scorer.scores(k, e))
+            meta.append(_episode_meta(split, e))
         path = save_scores(d / "scores.safetensors", per_episode, meta)
         grid = inputs["grid"]
         return {"path": str(path), "episodes": len(meta), "grid": grid, "vmin": vmin.as_record()}
 
     return Scores.from_record(cache.run(f"scores-seed{seed}", inputs, make))
-
-
-@dataclass(frozen=True)
-class _ScoringJob:
-    """What a scores stage's scorer is built from (sent as is to the replay workers)."""
-
-    cfg: PipelineConfig
-    seed: int
-    trained: Trained
-    llmd: LLMDFits
-    vmin: AccVmin
-    inputs: dict[str, Any]
-
-    def scorer(self, calib_eps: list[Any]) -> _Scorer:
-        return _Scorer.load(
-            self.cfg, self.seed, self.trained, self.llmd, self.vmin, self.inputs, calib_eps
-        )
-
-
-def _score_episodes(
-    job: _ScoringJob, calib_eps: list[Any], episodes: list[Any]
-) -> list[dict[str, torch.Tensor]]:
-    """Every score of ``episodes`` (the ``k``-th replayed from seed ``k``'s stream), in
-    order: in this process, or over ``baselines.workers`` processes of one torch thread
-    each, which replay what they are sent and return the scores (the same values)."""
-    import os
-
-    desc = f"scores seed {job.seed}"
-    # more processes than cores only slow the replay down (the scores are the same)
-    w = min(job.cfg.baselines.workers, len(episodes), os.cpu_count() or 1)
-    if w <= 1 or not job.cfg.baselines.detectors:
-        scorer = job.scorer(calib_eps)
-        return [
-            scorer.scores(k, e) for k, e in enumerate(progress_bar(episodes, desc=desc, unit="ep"))
-        ]
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    from vlafail_rl._numerics import _flushing
-    from vlafail_rl.data.collectors import workers_without_sigint
-    from vlafail_rl.detectors import detectors
-
-    # the workers get the registered replay detectors (a plugin's too) and this process's
-    # denormal setting, and read the episodes from their files themselves
-    init = (job, [e.path for e in calib_eps], detectors("replay"), _flushing())
-    out: list[dict[str, torch.Tensor] | None] = [None] * len(episodes)
-    bar = progress_bar(total=len(episodes), desc=desc, unit="ep")
-    pool = ProcessPoolExecutor(w, mp.get_context("spawn"), _start_worker, init)
-    try:
-        with workers_without_sigint():  # Ctrl-C reaches this process only
-            futures = {pool.submit(_score_in_worker, k, e.path): k for k, e in enumerate(episodes)}
-        for future in as_completed(futures):
-            out[futures[future]] = future.result()
-            bar.update(1)
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-        bar.close()
-    return out  # type: ignore[return-value]
-
-
-_WORKER_SCORER: _Scorer | None = None
-
-
-def _start_worker(
-    job: _ScoringJob, calib_paths: list[Path], replay: list[Any], flush: bool
-) -> None:
-    """A replay worker's start: one torch thread, denormals flushed where the driver
-    flushes them, the driver's replay detectors registered, its scorer built."""
-    global _WORKER_SCORER
-    from vlafail_rl._numerics import flush_denormals_in_process
-    from vlafail_rl.data.rollouts import load_episode
-    from vlafail_rl.detectors import detector_names, register_detector
-
-    torch.set_num_threads(1)
-    if flush:
-        flush_denormals_in_process()
-    known = set(detector_names())
-    for d in replay:
-        if d.name not in known:
-            register_detector(d)
-    _WORKER_SCORER = job.scorer([load_episode(p) for p in calib_paths])
-
-
-def _score_in_worker(k: int, path: Path) -> dict[str, torch.Tensor]:
-    from vlafail_rl.data.rollouts import load_episode
-
-    assert _WORKER_SCORER is not None, "the worker's initializer did not run"
-    return _WORKER_SCORER.scores(k, load_episode(path))
 
 
 @dataclass
