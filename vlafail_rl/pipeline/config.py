@@ -343,7 +343,8 @@ class PipelineConfig:
 PRESET_DESCRIPTIONS = {
     "rgb-quick": "image observations: PickCube with an image policy, the physical suites and "
     "the image-only ones (recolor, dim, camera, table colour); about 50 minutes on 2 cores",
-    "quick": "what 'make demo' runs: PickCube end to end in minutes on a 2-core machine",
+    "quick": "what 'make demo' runs: PickCube end to end in about 10 minutes on a 2-core "
+    "machine (576 s of stage time on an AMD EPYC VM, python -m benchmarks.bench_demo)",
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
     "full": "the six-task benchmark of docs/results.md (3 seeds)",
@@ -363,9 +364,11 @@ PRESETS: dict[str, PipelineConfig] = {
     "quick": PipelineConfig(
         run_dir=Path("runs/pipeline/quick"),
         # 40 demos / 1500 steps gave 10% ID success (too few successes to calibrate);
-        # 150 / 3000 gives 86%. 100 / 2500 keeps the run within minutes.
+        # 150 / 3000 gives 86%. On the same 100 demos, ID success over the trainer's 30
+        # evaluation rollouts: 2500 steps at lr 3e-4 70%, 1800 at 1e-3 77%, 1200 at 1e-3
+        # 67%, 2500 at batch 64 63% (docs/results-quick.md).
         demos=DemoSettings(num=100, workers=2),
-        train=TrainSettings(steps=2500, eval_episodes=10),
+        train=TrainSettings(steps=1800, lr=1e-3, eval_episodes=10),
         collect=CollectSettings(
             calibration_rollouts=30, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
