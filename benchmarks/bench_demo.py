@@ -102,7 +102,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     argv = argv[: argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--preset", default="quick")
-    parser.add_argument("--run-dir", type=Path, default=None, help="kept; must not exist yet")
+    parser.add_argument(
+        "--run-dir",
+        type=Path,
+        default=None,
+        help="kept (with --baseline also <run-dir>-baseline); must not exist yet",
+    )
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument(
         "--baseline",
@@ -129,9 +134,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 capture_output=True,
             )
             try:
-                base_rows, base_wall = run_preset(
-                    args.preset, scratch / "baseline-run", extra, tree
-                )
+                base_dir = scratch / "baseline-run"
+                if args.run_dir is not None:  # kept beside it
+                    base_dir = args.run_dir.with_name(args.run_dir.name + "-baseline")
+                base_rows, base_wall = run_preset(args.preset, base_dir, extra, tree)
             finally:
                 subprocess.run(
                     ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)],
