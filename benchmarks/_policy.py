@@ -26,6 +26,7 @@ def save_with_stats(policy: FlowPolicy, root: Path) -> tuple[Path, Path]:
     stats = LLMDStatistics.fit(
         [policy.last_layer_features(torch.randn(2048, policy.config.obs_dim))],
         checkpoint_fingerprint=fp,
+        noise_seed=policy.config.noise_seed,
     )
     stats.save(root / "stats.safetensors")
     return root / "ckpt", root / "stats.safetensors"
