@@ -326,3 +326,32 @@ def test_digests_are_stable_and_content_based(tmp_path):
     first = file_digest(p)
     p.write_bytes(b"abd")
     assert file_digest(p) != first
+
+
+def test_stages_run_together_compute_only_the_uncached_ones_in_one_call(tmp_path):
+    cache = StageCache(tmp_path)
+    cache.run("b", {"x": 2}, lambda d: ((d / "out.txt").write_text("b"), {"v": "b"})[1])
+    calls = []
+
+    def fn(dirs):
+        calls.append([d.name for d in dirs])
+        for d in dirs:
+            (d / "out.txt").write_text(d.name)
+        return [{"v": d.name} for d in dirs]
+
+    stages = [("a", {"x": 1}), ("b", {"x": 2}), ("c", {"x": 3})]
+    results = cache.run_together(stages, fn, weights=[3, 100, 1])
+    assert calls == [["a", "c"]]  # b was cached
+    assert [r["v"] for r in results] == ["a", "b", "c"]
+    docs = {n: json.loads((tmp_path / n / "stage.json").read_text()) for n in "ac"}
+    assert docs["a"]["together"] == docs["c"]["together"] == ["a", "c"]
+    total = docs["a"]["together_seconds"]
+    # each stage's share of the call's time, by weight (b's weight is not in the call)
+    assert docs["a"]["seconds"] == pytest.approx(0.75 * total)
+    assert docs["c"]["seconds"] == pytest.approx(0.25 * total)
+    # each is cached on its own, with its own key, as run() caches it
+    assert cache.run("a", {"x": 1}, lambda d: {"v": "never"})["v"] == "a"
+    again = cache.run_together(stages, fn)
+    assert calls == [["a", "c"]] and [r["key"] for r in again] == [r["key"] for r in results]
+    with pytest.raises(ValueError, match="2 stages computed together gave 1 results"):
+        cache.run_together([("d", {}), ("e", {})], lambda dirs: [{}])
