@@ -6,7 +6,7 @@ weights, fixed noise, LLMD and ACC on every step):
 
 - **suite by suite**: one :func:`~vlafail_rl.data.rollouts.collect_rollouts` per suite, each
   starting its workers (what the pipeline did);
-- **together**: one :func:`~vlafail_rl.data.collecting.collect_suites` call, one collector's
+- **together**: one :func:`~vlafail_rl.data.rollouts.collect_suites` call, one collector's
   workers running the suites in turn (a latency suite in a collector of its own: its env
   keeps an action queue);
 - **raw**: the same episodes (same suites and seeds) stepped in this process by the bare
@@ -31,8 +31,7 @@ from pathlib import Path
 from benchmarks._policy import random_policy, save_with_stats
 from benchmarks._timing import machine_line
 from vlafail_rl._seeds import PipelineSeeds
-from vlafail_rl.data.collecting import collect_suites
-from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, episode_seed
+from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, collect_suites, episode_seed
 from vlafail_rl.envs import SUITES, ChunkConfig, list_suites, make_env
 from vlafail_rl.pipeline.config import STATE_PRESET_FAMILIES
 from vlafail_rl.policies import (

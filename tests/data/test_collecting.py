@@ -10,8 +10,7 @@ import pytest
 import torch
 
 import vlafail_rl.data.collecting as collecting
-from vlafail_rl.data.collecting import collect_suites
-from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, load_rollouts
+from vlafail_rl.data.rollouts import CollectConfig, collect_rollouts, collect_suites, load_rollouts
 from vlafail_rl.envs import ChunkConfig, make_env
 from vlafail_rl.envs.sequence import EnvSequence
 

@@ -53,7 +53,7 @@ def test_every_collection_gets_the_mode_and_a_changed_mode_reuses_nothing(tmp_pa
             (cfg.out / "episodes.txt").write_text(f"{cfg.suite} {cfg.noise}")
         return [cfg.out for cfg in cfgs]
 
-    monkeypatch.setattr("vlafail_rl.data.collecting.collect_suites", fake_collect)
+    monkeypatch.setattr("vlafail_rl.data.rollouts.collect_suites", fake_collect)
     original = StageCache._open
 
     def recording_open(self, name, stage_inputs):

@@ -12,13 +12,27 @@ observations (for replay scoring), the success label at the horizon, the seed, t
 versions. Episode ``i`` of a collection always has the same seed, whatever the number of
 workers, so an interrupted collection resumes by collecting only the missing indices: nothing
 finished is lost or duplicated.
+
+:func:`collect_suites` runs several collections of one policy, task and detector settings
+(differing in suite, size, seed and folder: a task's test suites) through one collector:
+each worker runs its episodes collection after collection through an
+:class:`~vlafail_rl.envs.sequence.EnvSequence`, so workers start once, not once per
+collection (starting one takes longer than a ten-episode suite runs). Every episode is the one
+its collection alone would collect, and each folder keeps its own files, metadata and lock.
+Collections whose envs have other specs (a latency suite keeps an action queue in its state)
+or whose episode seeds collide run through collectors of their own. The collector side (env
+makers, collectors, splitting batches into episodes) is :mod:`vlafail_rl.data.collecting`.
 """
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import functools
 import json
 import logging
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,7 +41,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
-from vlafail_rl._io import atomic_write
+from vlafail_rl._io import OutputLock, atomic_write, check_output_dir
+from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl._seeds import collection_episode_seed
 
 __all__ = [
@@ -36,6 +51,7 @@ __all__ = [
     "Episode",
     "calibrate_rollouts",
     "collect_rollouts",
+    "collect_suites",
     "episode_files",
     "episode_seed",
     "load_episode",
@@ -150,14 +166,12 @@ def collect_rollouts(cfg: CollectConfig, progress: bool = True) -> Path:
     and the thresholds to the checkpoint, the statistics and the ACC settings. A resumed
     collection must have been started with the same settings: a difference is an error that
     names it, and nothing stored is touched. Several collections of one policy run through
-    one collector with :func:`~vlafail_rl.data.collecting.collect_suites`.
+    one collector with :func:`collect_suites`.
 
     Raises:
         ValueError: naming the file or setting, for any mismatch or bad input.
         OutputBusyError: if another process writes ``cfg.out``.
     """
-    from vlafail_rl.data.collecting import collect_suites
-
     return collect_suites([cfg], progress)[0]
 
 
@@ -513,3 +527,210 @@ def calibrate_rollouts(
     split = "bonferroni" if bonferroni else "none"
     ts = calibrate(scores, alpha, fail_members=fail_members(), alpha_split=split)
     return replace(ts, bound_to=threshold_binding(episodes[0].meta))
+
+
+_PER_COLLECTION = ("suite", "episodes", "out", "seed")
+"""The settings in which the collections of one :func:`collect_suites` call may differ."""
+
+
+@dataclass
+class _Job:
+    """One collection: its config, folder, episode metadata, missing indices, env config."""
+
+    cfg: CollectConfig
+    out: Path
+    meta: dict[str, str]
+    todo: list[int]
+    env_cfg: dict[str, Any]
+
+    def seed(self, index: int) -> int:
+        return episode_seed(self.cfg.seed, index)
+
+
+def collect_suites(cfgs: Sequence[CollectConfig], progress: bool = True) -> list[Path]:
+    """Collects (or completes) every collection of ``cfgs``, through shared workers.
+
+    The collections must share everything but their suite, size, base seed and folder (one
+    policy, task, statistics, thresholds, ACC and sampling settings, workers, backend). Each
+    is checked and locked as :func:`~vlafail_rl.data.rollouts.collect_rollouts` checks one,
+    all before any worker starts.
+
+    Returns:
+        The collection folders, in the order of ``cfgs``.
+
+    Raises:
+        ValueError: for collections that differ in another setting (naming it), or any
+            check of :func:`~vlafail_rl.data.rollouts.collect_rollouts`.
+        OutputBusyError: if another process writes one of the folders.
+    """
+    from vlafail_rl.envs import get_suite, get_task
+    from vlafail_rl.policies import check_env_inputs, load_chunked_policy
+
+    cfgs = list(cfgs)
+    if not cfgs:
+        return []
+    _check_shared(cfgs)
+    first = cfgs[0]
+    outs = [check_output_dir(c.out, "--out") for c in cfgs]
+    if len(set(outs)) != len(outs):
+        raise ValueError(f"two collections write one folder: {[str(o) for o in outs]}")
+    spec = get_task(first.task)
+    policy, ckpt_meta = load_chunked_policy(first.ckpt)
+    obs_mode, image_size = check_env_inputs(policy, first.obs_mode, first.image_size, first.ckpt)
+    for c in cfgs:
+        get_suite(c.task, c.suite, obs_mode)  # visual suites need an image policy
+    executed_for(first, policy)
+    acc = resolve_acc(first, policy)
+    stats, thresholds = _load_detector_inputs(first, policy, ckpt_meta["fingerprint"], acc)
+    with contextlib.ExitStack() as locks:
+        jobs = []
+        for c, out in zip(cfgs, outs, strict=True):
+            meta = collection_meta(c, spec.name, policy, ckpt_meta, stats, acc)
+            meta.update(obs_mode=obs_mode, image_size=str(image_size))
+            if thresholds is not None:
+                meta["thresholds"] = thresholds.digest()
+            locks.enter_context(OutputLock(out, f"vlafail collect {spec.name}/{c.suite}"))
+            (out / "episodes").mkdir(parents=True, exist_ok=True)
+            for stale in (out / "episodes").glob(".ep_*.tmp"):  # left by a killed writer
+                stale.unlink()
+            _check_same_collection(out, meta)
+            todo = [i for i in range(c.episodes) if i not in episode_files(out)]
+            if todo:
+                _check_resources(c, policy, meta, len(todo))
+                env_cfg = _env_config(c, policy, acc, stats, thresholds, ckpt_meta, meta)
+                jobs.append(_Job(c, out, meta, todo, env_cfg))
+        for group in _groups(jobs):
+            _collect(group, policy, progress)
+    return outs
+
+
+def _check_shared(cfgs: list[CollectConfig]) -> None:
+    """Refuses collections that differ in more than :data:`_PER_COLLECTION`."""
+    shared = [f.name for f in dataclasses.fields(CollectConfig) if f.name not in _PER_COLLECTION]
+    for c in cfgs[1:]:
+        differ = [n for n in shared if getattr(c, n) != getattr(cfgs[0], n)]
+        if differ:
+            raise ValueError(
+                f"collections run together must differ only in {', '.join(_PER_COLLECTION)}; "
+                f"these also differ in {', '.join(differ)}"
+            )
+
+
+def _env_config(
+    cfg: CollectConfig,
+    policy: Any,
+    acc: Any,
+    stats: Any,
+    thresholds: Any,
+    ckpt_meta: dict[str, Any],
+    meta: dict[str, str],
+) -> dict[str, Any]:
+    """What a worker builds one collection's env from (see :func:`_make_env`)."""
+    from vlafail_rl.detectors import detectors, fail_members
+    from vlafail_rl.envs import get_suite, get_task
+
+    return {
+        "task": get_task(meta["task"]),
+        "suite": get_suite(meta["task"], cfg.suite, meta["obs_mode"]),
+        "H": policy.chunk_length,
+        "R": acc.executed,
+        "stats": stats,
+        "fingerprint": ckpt_meta["fingerprint"],
+        "thresholds": thresholds,
+        "acc": acc,
+        "protocol": cfg.protocol,
+        "obs_mode": meta["obs_mode"],
+        "live": detectors("live"),
+        "fail_members": fail_members(),
+        "conditioning": _checked_conditioning(policy, meta["task"], cfg.suite, meta["obs_mode"]),
+    }
+
+
+def _groups(jobs: list[_Job]) -> list[list[_Job]]:
+    """The jobs in groups of one collector each: collections whose envs share their specs
+    (the suites' action latency, the one perturbation that adds state) and whose episode
+    seeds do not collide, in the given order."""
+    groups: list[tuple[int, set[int], list[_Job]]] = []
+    for job in jobs:
+        latency = job.env_cfg["suite"].action_latency
+        seeds = {job.seed(i) for i in job.todo}
+        for key, used, members in groups:
+            if key == latency and not used & seeds:
+                used |= seeds
+                members.append(job)
+                break
+        else:
+            groups.append((latency, seeds, [job]))
+    return [members for _, _, members in groups]
+
+
+def _worker_maker(jobs: list[_Job], slots: list[tuple[int, int]]) -> Any:
+    """A worker's env maker for its ``(job, index)`` slots (in order): the plain env of one
+    collection, or the sequence of several."""
+    from vlafail_rl.data.collecting import _make_env, _make_env_sequence
+
+    blocks: list[tuple[int, list[int]]] = []
+    for j, i in slots:
+        if not blocks or blocks[-1][0] != j:
+            blocks.append((j, []))
+        blocks[-1][1].append(jobs[j].seed(i))
+    if len(blocks) == 1:
+        j, seeds = blocks[0]
+        return functools.partial(_make_env, jobs[j].env_cfg, seeds)
+    return functools.partial(_make_env_sequence, [(jobs[j].env_cfg, s) for j, s in blocks])
+
+
+def _collect(jobs: list[_Job], policy: Any, progress: bool) -> None:
+    """The missing episodes of ``jobs`` through one collector, each written to its folder."""
+    from vlafail_rl.data.collecting import _EpisodeSplitter, _make_collector
+    from vlafail_rl.data.collectors import close_collector, workers_without_sigint
+    from vlafail_rl.policies import PolicyActor
+
+    cfg = jobs[0].cfg
+    queries = int(jobs[0].meta["horizon_queries"])
+    wanted = {(j, i) for j, job in enumerate(jobs) for i in job.todo}
+    w = min(cfg.workers, len(wanted))
+    per_worker = -(-len(wanted) // w)
+    # Pad every worker to the same count (sync collectors step all workers alike); padded
+    # slots run episodes of the last collection past its request, which are not stored: a
+    # collection holds exactly the requested episodes.
+    last = len(jobs) - 1
+    extra = range(jobs[last].cfg.episodes, jobs[last].cfg.episodes + w * per_worker)
+    slots = [(j, i) for j, job in enumerate(jobs) for i in job.todo]
+    slots += [(last, i) for i in extra[: w * per_worker - len(slots)]]
+    slot_of_seed = {jobs[j].seed(i): (j, i) for j, i in slots}
+    makers = [_worker_maker(jobs, slots[k::w]) for k in range(w)]
+    actor = PolicyActor(policy, noise=cfg.noise)
+    # Episodes have at most `queries` frames (exactly that at a fixed horizon, where each
+    # batch holds one whole episode per worker), so `total` frames let every worker finish
+    # its `per_worker` episodes; with end-on-success the loop stops as soon as all are stored.
+    total = w * per_worker * queries
+    quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
+    task = jobs[0].meta["task"]
+    suites = "+".join(job.cfg.suite for job in jobs)
+    bar = progress_bar(
+        total=len(wanted), desc=f"collect {task}/{suites}", unit="ep", enabled=progress
+    )
+    splitter = _EpisodeSplitter(w, queries)
+    collector = None
+    try:
+        with workers_without_sigint():  # Ctrl-C reaches this process only
+            collector = _make_collector(cfg, makers, actor, queries, total, w, quiet)
+        for batch in collector:
+            for traj in splitter.episodes(batch):
+                slot = slot_of_seed.get(int(traj.get("episode_seed").reshape(-1)[0]))
+                if slot in wanted:
+                    job = jobs[slot[0]]
+                    _write_episode(job.out, slot[1], traj, job.meta)
+                    wanted.discard(slot)
+                    bar.update(1)
+            if not wanted:
+                break
+    finally:
+        if collector is not None:
+            close_collector(collector)  # also its weight-sync schemes: see data/collectors.py
+        bar.close()
+    if wanted:
+        raise RuntimeError(
+            f"the collector stopped before episodes {sorted(wanted)} were complete; this is a bug"
+        )

@@ -90,13 +90,12 @@ def _collect_stages(
     """Cached: each ``what.episodes`` scored rollouts of ``what.suite``, with ACC's settings
     of the run (its ``"demos"`` v_min resolved) at R = ``what.executed`` (None: the
     policy's). The stages to (re)compute are collected together, through one set of workers
-    (:func:`~vlafail_rl.data.collecting.collect_suites`); each keeps its own folder and key."""
+    (:func:`~vlafail_rl.data.rollouts.collect_suites`); each keeps its own folder and key."""
     stages = [(w.name, _collect_inputs(cfg, task, w, trained, llmd, vmin)) for w in whats]
     by_dir = {cache.stage_dir(w.name): w for w in whats}
 
     def make(dirs: list[Path]) -> list[dict[str, Any]]:
-        from vlafail_rl.data.collecting import collect_suites
-        from vlafail_rl.data.rollouts import CollectConfig
+        from vlafail_rl.data.rollouts import CollectConfig, collect_suites
         from vlafail_rl.policies import load_chunked_policy
 
         chosen = [by_dir[d] for d in dirs]
