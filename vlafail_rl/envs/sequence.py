@@ -43,8 +43,16 @@ class EnvSequence(EnvBase):
             starts) an env whose specs differ from the first one's.
 
     Example:
-        >>> from torchrl.envs import GymEnv  # doctest: +SKIP
-        >>> env = EnvSequence([(lambda: GymEnv("Pendulum-v1"), 2)] * 2)  # doctest: +SKIP
+        >>> from vlafail_rl.envs import make_env
+        >>> env = EnvSequence([
+        ...     (lambda: make_env("PickCube", "id", seed_schedule=[1]), 1),
+        ...     (lambda: make_env("PickCube", "heavy", seed_schedule=[2]), 1),
+        ... ])
+        >>> td = env.rand_step(env.reset())  # block 0's episode takes a step
+        >>> td = env.reset()  # and ends: block 1's env is built
+        >>> env.block, env.env.suite_spec.name, int(td["episode_seed"].reshape(-1)[0])
+        (1, 'heavy', 2)
+        >>> env.close()
     """
 
     def __init__(self, blocks: Sequence[tuple[Callable[[], EnvBase], int]]) -> None:
