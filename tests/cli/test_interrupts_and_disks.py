@@ -86,6 +86,30 @@ def test_ctrl_c_while_collection_workers_start_is_one_line_without_worker_traceb
     assert "interrupted; everything finished so far is kept" in err
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("start_method", ["forkserver", "spawn"])
+def test_collection_workers_exit_when_the_command_is_killed(ckpt, tmp_path, start_method):
+    """SIGKILL of the command alone (not its group) leaves no worker behind: forked from a
+    fork server, the workers (and the server) are not the command's children."""
+    import psutil
+
+    out = tmp_path / "r"
+    args = [*_collect_args(ckpt, out, episodes=20, workers=2), "--start-method", start_method]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    parent = psutil.Process(proc.pid)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any((out / "episodes").glob("ep_*.safetensors")):
+        time.sleep(0.2)  # the workers are collecting
+    kids = parent.children(recursive=True)
+    assert len(kids) >= 2, kids
+    proc.kill()
+    proc.wait()
+    _, alive = psutil.wait_procs(kids, timeout=30)
+    for p in alive:  # do not leave them behind if the test fails
+        p.kill()
+    assert not alive, [(p.pid, p.name()) for p in alive]
+
+
 def test_a_plugin_that_raises_is_one_line_naming_it_and_plugins_load_from_the_working_dir(
     tmp_path,
 ):

@@ -39,7 +39,8 @@ def _same(a, b):
 
 
 def test_suites_collected_together_are_the_ones_collected_alone(ckpt, tmp_path, monkeypatch):
-    alone = _configs(ckpt, tmp_path / "alone")
+    # alone: spawned workers; together: workers forked from the fork server (the default)
+    alone = _configs(ckpt, tmp_path / "alone", start_method="spawn")
     for cfg in alone:
         collect_rollouts(cfg, progress=False)
     together = _configs(ckpt, tmp_path / "together")

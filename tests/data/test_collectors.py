@@ -62,3 +62,28 @@ def test_multisync_collector_script_exits_after_close_collector(scheme):
         pytest.fail(f"the script did not exit within {EXIT_TIMEOUT_S} s; stdout: {out}")
     assert done.returncode == 0, done.stderr[-4000:]
     assert "batch (2, 2)" in done.stdout and "end of script" in done.stdout
+
+
+def test_worker_start_methods_are_validated_and_the_fork_server_preloads():
+    import multiprocessing as mp
+
+    from vlafail_rl.data.collectors import WORKER_PRELOAD, worker_context
+    from vlafail_rl.data.config import CollectConfig
+
+    with pytest.raises(
+        ValueError, match="start_method must be one of forkserver, spawn; got 'fork'"
+    ):
+        worker_context("fork")
+    with pytest.raises(ValueError, match="start_method must be 'forkserver' or 'spawn', got 'x'"):
+        CollectConfig(ckpt="c", stats="s", start_method="x")
+    assert worker_context("spawn").get_start_method() == "spawn"
+    ctx = worker_context()
+    if "forkserver" not in mp.get_all_start_methods():  # not Linux: spawned workers
+        assert ctx.get_start_method() == "spawn"
+        return
+    assert ctx.get_start_method() == "forkserver"
+    from multiprocessing import forkserver
+
+    server = forkserver._forkserver
+    if server._forkserver_pid is None:  # not started yet in this process: it will preload
+        assert server._preload_modules == list(WORKER_PRELOAD)

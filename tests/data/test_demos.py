@@ -156,3 +156,24 @@ def test_demo_after_a_grasping_demo_starts_from_a_fresh_reset_observation():
     fresh = env.reset_with_seed(second["seed"])["observation"]
     env.close()
     assert torch.equal(second["tensors"]["obs"][0], fresh)
+
+
+def test_a_demo_does_not_depend_on_the_demos_its_worker_made_before():
+    """Seeds go to whichever worker is free, so a dataset is only reproducible (and a resumed
+    generation equal to an uninterrupted one) if each demo is a function of its seed alone:
+    before the plan env started every plan from a fresh scene, seed 1 made after seed 0
+    differed from seed 1 made first."""
+    from vlafail_rl.data.demos import _DemoMaker
+
+    def made(order: tuple[int, ...]) -> dict[int, dict]:
+        maker = _DemoMaker("PickCube", None, None, "id", "state", 0)
+        out = {seed: maker.make(seed) for seed in order}
+        maker.env.close()
+        return out
+
+    after, first = made((0, 1, 2)), made((2, 1))
+    for seed in (1, 2):
+        assert after[seed]["ok"] and first[seed]["ok"]
+        a, b = after[seed]["tensors"], first[seed]["tensors"]
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a), seed

@@ -88,12 +88,16 @@ def _make_collector(
 
         from torchrl.weight_update import SharedMemWeightSyncScheme
 
-        if mp.get_start_method(allow_none=True) == "fork":
-            # TorchRL follows the process-wide start method. Forked workers of a process
-            # that has rendered (an RGB trainer's evaluation) hang at start-up in the
-            # renderer, so start them fresh, as TorchRL does by default.
-            logger.info("collection workers: multiprocessing start method fork -> spawn")
-            mp.set_start_method("spawn", force=True)
+        from vlafail_rl.data.collectors import worker_context
+
+        # TorchRL follows the process-wide start method. Workers forked from this process
+        # would inherit its simulators and renderer (those of a process that has rendered,
+        # an RGB trainer's evaluation, hang at start-up), so they start from a fork server
+        # that has only imported (data/collectors.py worker_context) or fresh (spawn).
+        method = worker_context(cfg.start_method).get_start_method()
+        if mp.get_start_method(allow_none=True) != method:
+            logger.debug("collection workers: multiprocessing start method -> %s", method)
+            mp.set_start_method(method, force=True)
 
         # The policy never changes during collection; atomic=True (TorchRL's coming default)
         # gives each worker its own copy of the weights and silences the FutureWarning.

@@ -1,6 +1,10 @@
-"""Closing TorchRL collectors so that the interpreter can exit.
+"""Worker processes of collectors: how they start, how a Ctrl-C reaches them, how they close.
 
-TorchRL 0.15's ``MultiSyncCollector.shutdown()`` stops the worker processes but not the
+- :func:`worker_context`: workers forked from a preloaded fork server (or spawned);
+- :func:`workers_without_sigint`: starting workers so that a Ctrl-C stops them cleanly;
+- :func:`close_collector`: closing TorchRL collectors so that the interpreter can exit.
+
+Closing. TorchRL 0.15's ``MultiSyncCollector.shutdown()`` stops the worker processes but not the
 collector's weight-sync schemes (``SharedMemWeightSyncScheme``, the default one as well as one
 passed in ``weight_sync_schemes``). A scheme shuts itself down only in ``__del__``, which for a
 collector that lives until the end of the script runs during interpreter finalization: there
@@ -30,9 +34,61 @@ import threading
 from collections.abc import Iterator
 from typing import Any
 
-__all__ = ["close_collector", "workers_without_sigint"]
+from vlafail_rl.data.config import START_METHODS
+
+__all__ = ["START_METHODS", "close_collector", "worker_context", "workers_without_sigint"]
 
 logger = logging.getLogger(__name__)
+
+WORKER_PRELOAD = (
+    "__main__",  # as spawn does: functions of the user's script unpickle in the workers
+    "torch",
+    "tensordict",
+    "torchrl.envs",
+    "torchrl.collectors",
+    "mani_skill.envs",
+    "vlafail_rl.envs",
+    "vlafail_rl.policies",
+    "vlafail_rl.transforms",
+    "vlafail_rl.data.collecting",
+)
+"""What the fork server imports once, before it forks any worker."""
+
+
+def worker_context(start_method: str = "forkserver") -> Any:
+    """The multiprocessing context worker processes start from.
+
+    A spawned worker is a fresh interpreter that imports torch, TorchRL, ManiSkill and
+    vlafail-rl before it builds its simulator: about 10 s on a 2-core machine, longer than a
+    ten-episode suite takes to collect. With ``"forkserver"`` (the default, where the
+    platform has it: Linux) one server process imports :data:`WORKER_PRELOAD` once, and
+    every worker is forked from it, imports done, in well under a second. The server never
+    builds a simulator, renders or runs torch, so no simulator state, renderer or thread pool
+    crosses the fork; workers build their env after it, as spawned ones do, and collect the
+    same episodes bit for bit. The server lives as long as this process. ``"spawn"`` (or a
+    platform without fork servers) starts every worker fresh.
+
+    Raises:
+        ValueError: for another ``start_method``, naming the valid ones.
+    """
+    import multiprocessing as mp
+
+    if start_method not in START_METHODS:
+        raise ValueError(
+            f"start_method must be one of {', '.join(START_METHODS)}; got {start_method!r}"
+        )
+    if start_method == "forkserver" and "forkserver" in mp.get_all_start_methods():
+        from multiprocessing import forkserver
+
+        if not _forkserver_running(forkserver):  # preloads count only before it starts
+            mp.set_forkserver_preload(list(WORKER_PRELOAD))
+        return mp.get_context("forkserver")
+    return mp.get_context("spawn")
+
+
+def _forkserver_running(forkserver: Any) -> bool:
+    server = getattr(forkserver, "_forkserver", None)
+    return getattr(server, "_forkserver_pid", None) is not None
 
 
 def _weight_sync_schemes(collector: Any) -> list[Any]:

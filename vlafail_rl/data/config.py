@@ -34,6 +34,9 @@ OBS_MODES = ("state", "rgb")
 CAMERA_SIZE = 128
 """Side of the ManiSkill task cameras (``base_camera``) that ``rgb`` observations read."""
 
+START_METHODS = ("forkserver", "spawn")
+"""How local worker processes start (``CollectConfig.start_method``)."""
+
 
 def check_protocol(protocol: object, owner: str = "protocol") -> str:
     """``protocol`` if it names an episode protocol.
@@ -169,6 +172,10 @@ class CollectConfig:
     ray_address: str | None = None
     """With --backend ray: address of a running Ray cluster (e.g. 10.0.0.1:6379 or auto);
     None starts a local Ray instance with --workers CPUs."""
+    start_method: Literal["forkserver", "spawn"] = "forkserver"
+    """How local workers (--workers > 1) start: forkserver (Linux: torch, TorchRL and
+    ManiSkill imported once by a server process, each worker forked from it) or spawn (a
+    fresh interpreter per worker, about 10 s more per collection on 2 cores). Same episodes."""
     acc: ACCConfig | None = None
     """ACC's settings as one object (what the pipeline passes; no command-line flag): used as
     they are, instead of v_min, acc_ema and acc_start (which must then be None); its
@@ -206,6 +213,10 @@ class CollectConfig:
             raise ValueError(f"executed must be a positive int or None, got {self.executed!r}")
         if self.backend not in BACKENDS:
             raise ValueError(f"backend must be 'process' or 'ray', got {self.backend!r}")
+        if self.start_method not in START_METHODS:
+            raise ValueError(
+                f"start_method must be 'forkserver' or 'spawn', got {self.start_method!r}"
+            )
         if self.ray_address is not None and self.backend != "ray":
             raise ValueError(
                 f"ray_address={self.ray_address!r} needs backend='ray', got {self.backend!r}"

@@ -36,7 +36,6 @@ import os
 import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
@@ -166,8 +165,13 @@ class _DemoMaker:
         task_kwargs = dict(get_suite(task, suite, obs_mode).task_kwargs)
         self.control_mode = control_mode or self.spec.control_mode
         self.horizon = int(horizon or self.spec.episode_length)
+        # no reward: a demo stores none, and the dense reward is 7% of a step's time
         common = dict(
-            sim_backend="physx_cpu", render_backend="none", max_episode_steps=10**9, **task_kwargs
+            sim_backend="physx_cpu",
+            render_backend="none",
+            reward_mode="none",
+            max_episode_steps=10**9,
+            **task_kwargs,
         )
         self.plan_env = _Recorder(
             gym.make(self.spec.env_id, obs_mode="none", control_mode="pd_joint_pos", **common)
@@ -191,6 +195,12 @@ class _DemoMaker:
                 f"planner to make demos with; planners exist for {', '.join(sorted(MP_SOLUTIONS))}"
             )
         solve = MP_SOLUTIONS[self.spec.base_env_id]
+        from vlafail_rl.envs.maniskill import reset_with_fresh_contacts
+
+        # The planner's own reset is a plain one, and the PhysX solver state it leaves would
+        # make the plan depend on the demos this process planned before (so on which worker
+        # got which seed): every plan starts from a fresh scene instead.
+        reset_with_fresh_contacts(self.plan_env, seed=seed)
         try:
             result = solve(self.plan_env, seed=seed, debug=False, vis=False)
         except Exception as err:  # the planners raise on unreachable grasps etc.
@@ -277,22 +287,35 @@ def _init_worker(
     obs_mode: str,
     image_size: int,
     suite: str = "id",
+    parent: int | None = None,
 ) -> None:
     global _WORKER
     torch.set_num_threads(1)
-    _exit_with_parent()
+    _exit_with_parent(os.getppid() if parent is None else parent)
     _WORKER = _DemoMaker(task, control_mode, horizon, suite, obs_mode, image_size)
 
 
-def _exit_with_parent(poll_seconds: float = 1.0) -> None:
-    """Ends this worker process soon after its parent dies (killed or terminated, the
-    parent cannot shut its pool down, and the workers would go on planning as orphans)."""
+def _exit_with_parent(parent: int, poll_seconds: float = 1.0) -> None:
+    """Ends this worker process soon after ``parent``, the process that started the pool,
+    dies (killed or terminated, it cannot shut its pool down, and the workers would go on
+    planning as orphans). A worker forked from a fork server is that server's child, and the
+    server lives as long as its children: so the watch is on ``parent`` itself, not on this
+    process's parent."""
     import threading
 
-    parent = os.getppid()
+    server = os.getppid()
+
+    def alive() -> bool:
+        try:
+            os.kill(parent, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # it exists, under another user (a reused pid)
+            return True
+        return os.getppid() == server  # a spawned worker's parent is ``parent``
 
     def watch() -> None:
-        while os.getppid() == parent:
+        while alive():
             time.sleep(poll_seconds)
         os._exit(1)
 
@@ -428,11 +451,13 @@ def _run_parallel(
     record: Callable[[dict[str, Any]], None],
     have: Callable[[], int],
 ) -> None:
-    from vlafail_rl.data.collectors import workers_without_sigint
+    from vlafail_rl.data.collectors import worker_context, workers_without_sigint
 
-    ctx = get_context("spawn")  # fresh interpreters: no simulator state crosses a fork
+    # forked from a server that has only imported (or fresh, spawned, where there is none):
+    # no simulator state crosses a fork
+    ctx = worker_context()
     with ProcessPoolExecutor(
-        cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=worker_args
+        cfg.workers, mp_context=ctx, initializer=_init_worker, initargs=(*worker_args, os.getpid())
     ) as pool:
         pending: set[Future] = set()
         seed_iter = iter(seeds)
