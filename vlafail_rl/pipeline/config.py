@@ -344,7 +344,7 @@ PRESET_DESCRIPTIONS = {
     "rgb-quick": "image observations: PickCube with an image policy, the physical suites and "
     "the image-only ones (recolor, dim, camera, table colour); about 50 minutes on 2 cores",
     "quick": "what 'make demo' runs: PickCube end to end in under 10 minutes on a 2-core "
-    "machine (501 s of stage time on an AMD EPYC VM, python -m benchmarks.bench_demo)",
+    "machine (440 s of stage time on an AMD EPYC VM, python -m benchmarks.bench_demo)",
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
     "full": "the six-task benchmark of docs/results.md (3 seeds)",
@@ -366,13 +366,18 @@ PRESETS: dict[str, PipelineConfig] = {
         # 40 demos / 1500 steps gave 10% ID success (too few successes to calibrate);
         # 150 / 3000 gives 86%. On the same 100 demos, ID success over the trainer's 30
         # evaluation rollouts: 2500 steps at lr 3e-4 70%, 1800 at 1e-3 77%, 1200 at 1e-3
-        # 67%, 2500 at batch 64 63% (docs/results-quick.md).
+        # 67%, 2500 at batch 64 63%; over 50: 1800 at 1e-3 86%, 1500 at 1e-3 or 1.5e-3 80%,
+        # 1300 at 1.5e-3 80%, at 1e-3 78% (docs/results-quick.md).
         demos=DemoSettings(num=100, workers=2),
         train=TrainSettings(steps=1800, lr=1e-3, eval_episodes=10),
         collect=CollectSettings(
             calibration_rollouts=30, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
         calibration=CalibrationSettings(sizes=(20,)),
+        # 8 policy samples per replayed step instead of the paper's 32: the replay takes 36 s
+        # instead of 107, and on the same rollouts every baseline's AUCPR and AUCPDT stays
+        # inside its episode-bootstrap interval at 32 (docs/results-quick.md).
+        baselines=BaselineSettings(samples=8),
     ),
     # Image observations: the quick run with camera images (64 x 64 from the 128 x 128
     # camera), on a subset of suites covering physical, visual, camera and background shifts.

@@ -37,7 +37,7 @@ from vlafail_rl.report.tables import (
     threshold_tables,
 )
 
-__all__ = ["build_report", "environment_info"]
+__all__ = ["baselines_line", "build_report", "environment_info"]
 
 CSS = """
 body { font-family: system-ui, sans-serif; max-width: 1100px; margin: 2em auto; color: #222; }
@@ -100,6 +100,20 @@ def _task_figures(
     return out
 
 
+def baselines_line(config: Mapping[str, Any]) -> str | None:
+    """The replayed baselines and their policy samples per step, in words (None for a
+    config that does not record them, or names no baseline)."""
+    base = config.get("baselines")
+    if not isinstance(base, Mapping) or not base.get("detectors"):
+        return None
+    from vlafail_rl.detectors.registry import title
+
+    names = ", ".join(title(str(d)) for d in base["detectors"])
+    n = int(base.get("samples", 32))
+    paper = "the paper's count" if n == 32 else "the paper uses 32"
+    return f"Baselines ({names}): {n} policy samples per replayed step ({paper})."
+
+
 def build_report(
     out_dir: Path,
     runs: Sequence[Mapping[str, Any]],
@@ -132,7 +146,7 @@ def build_report(
         aim_items.append(head + "\n".join(f"- {a}" for a in aims(pdocs)))
     sections.append(("Aims checked on these results", aim_items))
     headline = docs[0].get("protocol", "fixed-horizon")
-    sampling = sampling_line(docs)
+    sampling = " ".join(x for x in (sampling_line(docs), baselines_line(config)) if x)
     sections.append(
         (
             f"Failure detection (Table 1 analogue, {headline})",
