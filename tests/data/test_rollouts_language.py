@@ -54,3 +54,25 @@ def test_a_language_suite_needs_a_policy_that_reads_instructions(ckpt, tmp_path)
     )
     with pytest.raises(ValueError, match="language suites need an instruction-conditioned"):
         collect_rollouts(cfg, progress=False)
+
+
+def test_a_served_policy_refuses_a_too_long_instruction_up_front_too(tmp_path):
+    """Through `vlafail serve` the text encoder stays on the server: the collection asks it
+    (check_instruction) before starting workers and gets the same one-line refusal."""
+    from vlafail_rl.policies import load_chunked_policy
+    from vlafail_rl.policies.server import PolicyServer, write_address
+
+    ckpt, stats = _short_encoder_policy(tmp_path)
+    local, meta = load_chunked_policy(ckpt)
+    words = len(TASK_INSTRUCTIONS["PickCube"][0].split())
+    with PolicyServer(local, meta) as server:
+        address = write_address(tmp_path / "addr", server.url, server.token, meta["fingerprint"])
+        cfg = CollectConfig(ckpt=address, stats=stats, episodes=1, out=tmp_path / "o", v_min=0.01)
+        with pytest.raises(
+            ValueError, match=rf"has {words} words, more than .*max_words=3\) \(the policy served"
+        ):
+            collect_rollouts(cfg, progress=False)
+        remote, _ = load_chunked_policy(address)
+        remote.check_instruction("pick up cube")  # within the limit: no error
+        remote.close()
+    assert not (tmp_path / "o").exists() or not list((tmp_path / "o").rglob("*.safetensors"))

@@ -207,6 +207,12 @@ def test_an_instruction_conditioned_policy_is_served_with_its_conditioning(tmp_p
     with PolicyServer(load_chunked_policy(_plain(tmp_path))[0], meta) as server:
         remote = RemotePolicy(server.url, server.token)
         assert remote.conditioning is None
+        assert remote.check_instruction is None  # nothing to check: no text encoder
+        # asked anyway (an older client, a hand-made message): a clear refusal, no crash
+        reply = remote._exchange(
+            {"op": "check_instruction", "id": 0, "text": "pick"}, "a check", returned=("request",)
+        )
+        assert reply["op"] == "error" and "checks no instruction" in reply["error"]
         remote.close()
 
 

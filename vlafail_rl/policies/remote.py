@@ -70,11 +70,13 @@ class RemotePolicy:
             if extra in spec:
                 setattr(self, extra, int(spec[extra]))
         # an instruction-conditioned policy's observation layout (the collection's envs then
-        # append the instruction); its text encoder stays on the server, which refuses an
-        # instruction it cannot take
+        # append the instruction); its text encoder stays on the server, which answers
+        # check_instruction (a collection asks before it starts workers)
         self.conditioning: Conditioning | None = None
         if spec.get("conditioning") is not None:
             self.conditioning = Conditioning(**spec["conditioning"])
+        if not spec.get("checks_instructions"):
+            self.check_instruction = None  # type: ignore[assignment]
         for name in OPTIONAL_CAPABILITIES:
             if name not in self.capabilities:
                 setattr(self, name, None)  # has_capability(self, name) is then False
@@ -109,7 +111,11 @@ class RemotePolicy:
             raise PolicyServerError(f"the policy server at {self.url} sent {reply.get('op')!r}")
         return reply
 
-    def _exchange(self, message: dict[str, Any], what: str) -> dict[str, Any]:
+    def _exchange(
+        self, message: dict[str, Any], what: str, returned: tuple[str, ...] = ()
+    ) -> dict[str, Any]:
+        """The server's reply to ``message``; an error reply raises PolicyServerError,
+        except one of a kind in ``returned``, which is returned."""
         from websockets.exceptions import ConnectionClosed
 
         try:
@@ -130,7 +136,7 @@ class RemotePolicy:
             ) from None
         except WireError as err:
             raise PolicyServerError(f"the policy server at {self.url} sent {err}") from None
-        if reply.get("op") == "error":
+        if reply.get("op") == "error" and reply.get("kind") not in returned:
             kind = reply.get("kind")
             error = reply.get("error")
             if kind in ("auth", "version"):
@@ -154,20 +160,35 @@ class RemotePolicy:
         self.__dict__.update(state)
         self._ids = itertools.count()
 
+    def _reconnect(self) -> None:
+        """Connects again if unpickled in a worker or closed by an error, refusing a server
+        that now serves another checkpoint."""
+        if self._conn is not None:
+            return
+        welcome = self._connect()
+        if welcome.get("meta", {}).get("fingerprint") != self.meta.get("fingerprint"):
+            self.close()
+            raise PolicyServerError(
+                f"the policy server at {self.url} now serves checkpoint "
+                f"{welcome.get('meta', {}).get('fingerprint')!r}, not "
+                f"{self.meta.get('fingerprint')!r} it served before"
+            )
+
     def _call(self, method: str, batch: TensorDictBase, **args: Any) -> list[torch.Tensor]:
-        if self._conn is None:  # unpickled in a worker, or closed by an error: reconnect
-            welcome = self._connect()
-            if welcome.get("meta", {}).get("fingerprint") != self.meta.get("fingerprint"):
-                self.close()
-                raise PolicyServerError(
-                    f"the policy server at {self.url} now serves checkpoint "
-                    f"{welcome.get('meta', {}).get('fingerprint')!r}, not "
-                    f"{self.meta.get('fingerprint')!r} it served before"
-                )
+        self._reconnect()
         entries = {k: batch.get(k) for k in self.in_keys}
         message = {"op": "call", "id": next(self._ids), "method": method}
         message.update(batch=entries, args=args)
         return self._exchange(message, method)["values"]
+
+    def check_instruction(self, text: str) -> None:
+        """Raises ValueError (one line, the server's text encoder's reason) if the served
+        policy cannot take ``text``. Present only where the server checks instructions."""
+        self._reconnect()
+        message = {"op": "check_instruction", "id": next(self._ids), "text": text}
+        reply = self._exchange(message, "the instruction check", returned=("instruction",))
+        if reply.get("op") == "error":
+            raise ValueError(f"{reply.get('error')} (the policy served at {self.url})")
 
     # -- the protocol ----------------------------------------------------------------------
     def _rows(self, batch: TensorDictBase) -> int:

@@ -76,6 +76,9 @@ def policy_spec(policy: ChunkedPolicy) -> dict[str, Any]:
     cond = conditioning_of(policy)
     if cond is not None:  # an instruction-conditioned policy: the client's envs carry it
         spec["conditioning"] = asdict(cond)
+        # its text encoder stays here: a client asks (op "check_instruction") before it
+        # starts workers whether the encoder takes an instruction
+        spec["checks_instructions"] = callable(getattr(policy, "check_instruction", None))
     return spec
 
 
@@ -248,6 +251,8 @@ class PolicyServer:
         except WireError as err:
             return {"op": "error", "kind": "request", "id": None, "error": str(err)}
         rid = message.get("id")
+        if message.get("op") == "check_instruction":
+            return self._check_instruction(rid, message.get("text"))
         try:
             request = self._request(message)
         except WireError as err:
@@ -263,6 +268,22 @@ class PolicyServer:
                 "error": f"{type(err).__name__}: {err}",
             }
         return {"op": "result", "id": rid, "values": list(values)}
+
+    def _check_instruction(self, rid: Any, text: Any) -> dict[str, Any]:
+        """Whether the policy's text encoder takes ``text`` (a pure check: it runs here, in
+        the connection's thread, not in the policy's queue)."""
+        check = getattr(self.policy, "check_instruction", None)
+        if not self._spec.get("checks_instructions") or check is None:
+            error = "this policy checks no instruction (it reads none, or has no check)"
+            return {"op": "error", "kind": "request", "id": rid, "error": error}
+        if not isinstance(text, str):
+            error = f"check_instruction needs a 'text' string, got {type(text).__name__}"
+            return {"op": "error", "kind": "request", "id": rid, "error": error}
+        try:
+            check(text)
+        except ValueError as err:
+            return {"op": "error", "kind": "instruction", "id": rid, "error": str(err)}
+        return {"op": "result", "id": rid, "values": []}
 
     def _request(self, message: dict[str, Any]) -> _Request:
         if message.get("op") != "call":
