@@ -315,6 +315,36 @@ def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
     assert {n.split("/")[-1] for n, ev in back["events"] if ev == "ran"} == ran
 
 
+def test_scores_replayed_in_worker_processes_equal_the_in_process_ones(first, tmp_path):
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+
+    cfg, _ = first
+    copy = tmp_path / "workers"
+    shutil.copytree(cfg.run_dir, copy)
+    two = replace(cfg, run_dir=copy, baselines=replace(cfg.baselines, workers=2))
+    # how many processes replay is not an input of any stage: nothing recomputes
+    assert all(ev == "skipped" for _, ev in run_pipeline(two)["events"])
+    for k in range(cfg.seeds):
+        shutil.rmtree(copy / "PushCube" / f"scores-seed{k}")
+    result = run_pipeline(two)
+    ran = {n.split("/")[-1] for n, ev in result["events"] if ev == "ran"}
+    # the same key, so the evaluation that read them stays cached
+    assert ran == {"scores-seed0", "scores-seed1", "report"}
+    for k in range(cfg.seeds):
+        files = [root / "PushCube" / f"scores-seed{k}" / "scores.safetensors" for root in
+                 (cfg.run_dir, copy)]  # fmt: skip
+        alone, pooled = (load_file(str(f)) for f in files)
+        assert alone.keys() == pooled.keys() and any("/ace" in key for key in alone)
+        for key in alone:
+            assert torch.equal(alone[key], pooled[key]), (k, key)
+        metas = []
+        for f in files:
+            with safe_open(str(f), framework="pt") as fh:
+                metas.append(fh.metadata())
+        assert metas[0] == metas[1]
+
+
 def test_benchmark_script_publishes_the_cached_report(first, tmp_path):
     cfg, _ = first
     spec = importlib.util.spec_from_file_location(

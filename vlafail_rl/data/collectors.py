@@ -2,6 +2,7 @@
 
 - :func:`worker_context`: workers forked from a preloaded fork server (or spawned);
 - :func:`workers_without_sigint`: starting workers so that a Ctrl-C stops them cleanly;
+- :func:`exit_with_parent`: a pool worker that ends when the process that started it dies;
 - :func:`close_collector`: closing TorchRL collectors so that the interpreter can exit.
 
 Closing. TorchRL 0.15's ``MultiSyncCollector.shutdown()`` stops the worker processes but not the
@@ -29,14 +30,22 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from typing import Any
 
 from vlafail_rl.data.config import START_METHODS
 
-__all__ = ["START_METHODS", "close_collector", "worker_context", "workers_without_sigint"]
+__all__ = [
+    "START_METHODS",
+    "close_collector",
+    "exit_with_parent",
+    "worker_context",
+    "workers_without_sigint",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +98,31 @@ def worker_context(start_method: str = "forkserver") -> Any:
 def _forkserver_running(forkserver: Any) -> bool:
     server = getattr(forkserver, "_forkserver", None)
     return getattr(server, "_forkserver_pid", None) is not None
+
+
+def exit_with_parent(parent: int, poll_seconds: float = 1.0) -> None:
+    """Ends this worker process soon after ``parent``, the process that started its pool,
+    dies (killed or terminated, it cannot shut its pool down, and the workers would go on
+    working as orphans). A worker forked from a fork server is that server's child, and the
+    server lives as long as its children: so the watch is on ``parent`` itself, not on this
+    process's parent."""
+    server = os.getppid()
+
+    def alive() -> bool:
+        try:
+            os.kill(parent, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # it exists, under another user (a reused pid)
+            return True
+        return os.getppid() == server  # a spawned worker's parent is ``parent``
+
+    def watch() -> None:
+        while alive():
+            time.sleep(poll_seconds)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _weight_sync_schemes(collector: Any) -> list[Any]:

@@ -291,35 +291,10 @@ def _init_worker(
 ) -> None:
     global _WORKER
     torch.set_num_threads(1)
-    _exit_with_parent(os.getppid() if parent is None else parent)
+    from vlafail_rl.data.collectors import exit_with_parent
+
+    exit_with_parent(os.getppid() if parent is None else parent)
     _WORKER = _DemoMaker(task, control_mode, horizon, suite, obs_mode, image_size)
-
-
-def _exit_with_parent(parent: int, poll_seconds: float = 1.0) -> None:
-    """Ends this worker process soon after ``parent``, the process that started the pool,
-    dies (killed or terminated, it cannot shut its pool down, and the workers would go on
-    planning as orphans). A worker forked from a fork server is that server's child, and the
-    server lives as long as its children: so the watch is on ``parent`` itself, not on this
-    process's parent."""
-    import threading
-
-    server = os.getppid()
-
-    def alive() -> bool:
-        try:
-            os.kill(parent, 0)
-        except ProcessLookupError:
-            return False
-        except PermissionError:  # it exists, under another user (a reused pid)
-            return True
-        return os.getppid() == server  # a spawned worker's parent is ``parent``
-
-    def watch() -> None:
-        while alive():
-            time.sleep(poll_seconds)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def _work(seed: int) -> dict[str, Any]:

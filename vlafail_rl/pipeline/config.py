@@ -240,9 +240,17 @@ class BaselineSettings:
     """Policy samples per step (the paper: 32)."""
     ace_alpha: float = 0.1
     """ACE's grid cell-size factor."""
+    workers: int = 1
+    """Processes the scores stages replay episodes in, one torch thread each (1: in this
+    process, at its thread count); not part of any stage's key: the scores are the same for
+    any number. On the 2-core AMD EPYC VM two one-thread workers replayed no faster than one
+    two-thread process (0.94-1.13x, python -m benchmarks.bench_replay_workers), so the
+    presets keep 1; it is meant for machines with many cores."""
 
     def __post_init__(self) -> None:
         from vlafail_rl.detectors.registry import detector_names
+
+        _positive("baselines", workers=self.workers)
 
         valid = detector_names("replay")
         unknown = sorted(set(self.detectors) - set(valid))

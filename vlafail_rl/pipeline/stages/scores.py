@@ -4,6 +4,9 @@ calibration and test rollouts under seed ``k``: the live ones as stored, LLMD un
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -87,17 +90,76 @@ def _scores_stage(
         splits = [("calibration", e) for e in calib_eps]
         for t in tests:
             splits += [("test", e) for e in load_rollouts(t.path)]
-        scorer = _Scorer.load(cfg, seed, trained, llmd, vmin, inputs, calib_eps)
-        per_episode: list[dict[str, torch.Tensor]] = []
-        meta: list[dict[str, Any]] = []
-        for k, (split, e) in enumerate(progress_bar(splits, desc=f"scores seed {seed}", unit="ep")):
-            per_episode.append(scorer.scores(k, e))
-            meta.append(_episode_meta(split, e))
+        scorer_args = (cfg, seed, trained, llmd, vmin, inputs, calib_eps)
+        episodes = [e for _, e in splits]
+        per_episode = list(
+            progress_bar(
+                _score_episodes(scorer_args, episodes, cfg.baselines.workers),
+                total=len(episodes),
+                desc=f"scores seed {seed}",
+                unit="ep",
+            )
+        )
+        meta = [_episode_meta(split, e) for split, e in splits]
         path = save_scores(d / "scores.safetensors", per_episode, meta)
         grid = inputs["grid"]
         return {"path": str(path), "episodes": len(meta), "grid": grid, "vmin": vmin.as_record()}
 
     return Scores.from_record(cache.run(f"scores-seed{seed}", inputs, make))
+
+
+def _score_episodes(
+    scorer_args: tuple[Any, ...], episodes: list[Any], workers: int
+) -> Iterator[dict[str, torch.Tensor]]:
+    """Every score of each episode, in order (the ``k``-th episode's replay seed is
+    ``PipelineSeeds.replay(seed, k)`` wherever it runs).
+
+    With ``workers > 1`` the episodes are replayed in that many processes, one torch thread
+    each, forked from the collectors' fork server (``worker_context``): on a few cores, the
+    policy's thin matmuls run closer to the machine's peak on one thread each than on all
+    threads in one process. The scores are the same, bit for bit.
+    """
+    if workers == 1 or len(episodes) < 2:
+        scorer = _Scorer.load(*scorer_args)
+        for k, e in enumerate(episodes):
+            yield scorer.scores(k, e)
+        return
+    from vlafail_rl.data.collectors import worker_context, workers_without_sigint
+
+    workers = min(workers, len(episodes))
+    with ProcessPoolExecutor(
+        workers,
+        mp_context=worker_context(),
+        initializer=_init_worker,
+        initargs=(scorer_args, os.getpid()),
+    ) as pool:
+        with workers_without_sigint():  # the first submissions start the workers
+            futures = [pool.submit(_score_in_worker, k, e) for k, e in enumerate(episodes)]
+        try:
+            for fut in futures:
+                yield {name: torch.from_numpy(v) for name, v in fut.result().items()}
+        finally:
+            for fut in futures:
+                fut.cancel()
+
+
+_WORKER_SCORER: _Scorer | None = None
+
+
+def _init_worker(scorer_args: tuple[Any, ...], parent: int) -> None:
+    from vlafail_rl.data.collectors import exit_with_parent
+
+    global _WORKER_SCORER
+    torch.set_num_threads(1)
+    exit_with_parent(parent)
+    _WORKER_SCORER = _Scorer.load(*scorer_args)
+
+
+def _score_in_worker(k: int, e: Any) -> dict[str, Any]:
+    """The ``k``-th episode's scores as numpy arrays (sent back by value, not through
+    shared-memory file descriptors)."""
+    assert _WORKER_SCORER is not None
+    return {name: v.contiguous().numpy() for name, v in _WORKER_SCORER.scores(k, e).items()}
 
 
 @dataclass
