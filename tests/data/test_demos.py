@@ -177,3 +177,29 @@ def test_a_demo_does_not_depend_on_the_demos_its_worker_made_before():
         a, b = after[seed]["tensors"], first[seed]["tensors"]
         assert a.keys() == b.keys()
         assert all(torch.equal(a[k], b[k]) for k in a), seed
+
+
+def test_skipping_the_planning_envs_success_checks_changes_no_demo(monkeypatch):
+    """The plan and conversion envs report success False without evaluating the task (a
+    contact-force grasp test per step); the demos are the ones made with every check run,
+    and the planning env evaluates again after the block."""
+    import contextlib
+
+    from vlafail_rl.data import demos
+
+    def made() -> dict[int, dict]:
+        maker = demos._DemoMaker("PickCube", None, None, "id", "state", 0)
+        out = {seed: maker.make(seed) for seed in (0, 1)}
+        success = maker.plan_env.unwrapped.evaluate()["success"]  # the task's own check again
+        assert "evaluate" not in vars(maker.plan_env.unwrapped) and success.dtype == torch.bool
+        maker.env.close()
+        return out
+
+    skipped = made()
+    monkeypatch.setattr(demos, "_success_unchecked", lambda env: contextlib.nullcontext())
+    checked = made()
+    assert any(r["ok"] for r in skipped.values())
+    for seed in (0, 1):
+        assert skipped[seed]["ok"] == checked[seed]["ok"], seed
+        a, b = skipped[seed].get("tensors", {}), checked[seed].get("tensors", {})
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), seed

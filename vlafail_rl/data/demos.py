@@ -34,7 +34,7 @@ import json
 import logging
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
 from typing import Any
@@ -145,6 +145,24 @@ class _Recorder:
         return getattr(self.env, name)
 
 
+@contextlib.contextmanager
+def _success_unchecked(env: Any) -> Iterator[None]:
+    """Within the block, ``env``'s steps and resets report ``success`` False without
+    evaluating the task (its success check, a grasp test from contact forces on most tasks,
+    is about a quarter of a demo's time). Evaluating only reads the scene: the simulation
+    runs as it would, only the step's ``info`` differs."""
+    base = env.unwrapped
+
+    def unchecked() -> dict[str, torch.Tensor]:
+        return {"success": torch.zeros(base.num_envs, dtype=torch.bool, device=base.device)}
+
+    base.evaluate = unchecked
+    try:
+        yield
+    finally:
+        del base.evaluate
+
+
 class _DemoMaker:
     """Per-process simulators for one task, reused across seeds."""
 
@@ -202,11 +220,13 @@ class _DemoMaker:
         # got which seed): every plan starts from a fresh scene instead.
         reset_with_fresh_contacts(self.plan_env, seed=seed)
         try:
-            result = solve(self.plan_env, seed=seed, debug=False, vis=False)
+            # the planners read no step's info: success is evaluated once, where the plan ends
+            with _success_unchecked(self.plan_env):
+                result = solve(self.plan_env, seed=seed, debug=False, vis=False)
         except Exception as err:  # the planners raise on unreachable grasps etc.
             logger.debug("motion planning failed for seed %d: %s", seed, err)
             return None
-        if result == -1 or not bool(result[-1]["success"].reshape(-1)[0]):
+        if result == -1 or not bool(self.plan_env.unwrapped.evaluate()["success"].reshape(-1)[0]):
             return None
         return list(self.plan_env.actions)
 
@@ -222,9 +242,10 @@ class _DemoMaker:
         # the demo must not depend on the demos before it (contacts, solver state)
         reset_with_fresh_contacts(self.ori_env, seed=seed)
         reset_with_fresh_contacts(self.env, seed=seed)
-        from_pd_joint_pos(
-            self.control_mode, [a.numpy() for a in joint_actions], self.ori_env, self.env
-        )
+        with _success_unchecked(self.ori_env):  # the converter reads only self.env's info
+            from_pd_joint_pos(
+                self.control_mode, [a.numpy() for a in joint_actions], self.ori_env, self.env
+            )
         length = len(self.env.actions)
         if length == 0 or not self.env.success[-1]:
             return {"seed": seed, "ok": False, "reason": "conversion did not succeed"}
