@@ -115,9 +115,9 @@ def _score_episodes(
     ``PipelineSeeds.replay(seed, k)`` wherever it runs).
 
     With ``workers > 1`` the episodes are replayed in that many processes, one torch thread
-    each, forked from the collectors' fork server (``worker_context``): on a few cores, the
-    policy's thin matmuls run closer to the machine's peak on one thread each than on all
-    threads in one process. The scores are the same, bit for bit.
+    each, forked from the collectors' fork server (``worker_context``), for machines with
+    many cores (on 2 cores it measured no faster than one process: BaselineSettings.workers).
+    The scores are the same, bit for bit.
     """
     if workers == 1 or len(episodes) < 2:
         scorer = _Scorer.load(*scorer_args)
