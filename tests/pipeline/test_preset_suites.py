@@ -53,3 +53,14 @@ def test_families_select_among_every_suite():
     assert _suites(named, "PickCube") == ["id", "robot-init"]
     with pytest.raises(ValueError, match=r"collect.families must be family names, got \(''"):
         CollectSettings(families=("",))
+
+
+def test_multitask_rgb_runs_every_image_suite_and_the_language_suites():
+    cfg = PRESETS["multitask-rgb"]
+    assert cfg.obs_mode == "rgb" and cfg.tasks == ("PickCube", "PushCube")
+    for task in cfg.tasks:
+        suites = _suites(cfg, task, True)  # an instruction-conditioned policy
+        assert suites == list_suites(task, "rgb", language=True)
+        language = [s for s in suites if SUITES[s].family == "language"]
+        assert len(language) == 5 and {"jpeg", "camera-orbit", "robot-init"} <= set(suites)
+        assert set(suites) - set(language) == set(list_suites(task, "rgb"))

@@ -163,3 +163,97 @@ def _frames(path):
 
     _, doc = load_dataset(path)
     return doc["num_episodes"] * doc["horizon"]
+
+
+# ---------------------------------------------------------------------- images
+def _rgb_data(n, t, o, d, side, first):
+    pix = torch.arange(first, first + n * t, dtype=torch.uint8).reshape(n, t, 1, 1, 1)
+    return TensorDict(
+        {
+            "obs": torch.zeros(n, t, o),
+            "action": torch.randn(n, t, d),
+            "pixels": pix.expand(n, t, side, side, 3).clone(),
+            "object_pos": torch.randn(n, t, 3),
+        },
+        [n],
+    )
+
+
+def test_image_windows_carry_every_tasks_pixels_and_first_frames():
+    a, b = _rgb_data(2, 5, 3, 4, 8, 0), _rgb_data(1, 4, 2, 4, 8, 100)
+    w = MultiTaskWindows([("PickCube", a), ("PushCube", b)], 3, TOK)
+    assert w.image_size == 8
+    # brute force: the first frames are each demo's step 0, task after task
+    assert w.first_frames().tolist() == [0, 5, 10]
+    batch = w.batch(torch.tensor([0, 6, 12]), torch.Generator().manual_seed(0))
+    assert batch["pixels"][:, 0, 0, 0].tolist() == [0, 6, 102]  # sample i is its step's image
+    assert torch.equal(batch["object_pos"][2], b["object_pos"][0, 2])
+    w.cache_image_tokens(lambda p: p.float().mean((1, 2, 3)).reshape(-1, 1, 1), block=4)
+    cached = w.batch(torch.tensor([12]), torch.Generator().manual_seed(0))
+    assert "pixels" not in cached and cached["image_tokens"].reshape(-1).tolist() == [102.0]
+    with pytest.raises(ValueError, match=r"different sides .*'PickCube': 8, 'PushCube': 0"):
+        MultiTaskWindows([("PickCube", a), ("PushCube", _data(1, 4, 2, 4, 2))], 3, TOK)
+
+
+@pytest.mark.slow
+def test_a_tiny_rgb_multitask_run_trains_one_image_policy_and_fits_llmd_on_its_images(tmp_path):
+    """Real RGB demos of both tasks (rendered on the CPU), the two training stages, the
+    LLMD stage's input with every task's images, and one scored image rollout."""
+    from vlafail_rl.data.config import CollectConfig
+    from vlafail_rl.data.demos import load_dataset
+    from vlafail_rl.data.rollouts import collect_rollouts, load_rollouts
+    from vlafail_rl.pipeline.config import PipelineConfig
+    from vlafail_rl.pipeline.stages.llmd import _fit_obs
+    from vlafail_rl.pipeline.stages.results import Demos
+    from vlafail_rl.policies import load_chunked_policy
+    from vlafail_rl.training import fit_llmd
+
+    for task in TASKS:
+        generate_demos(
+            DemoConfig(task=task, num=1, out_dir=tmp_path / "demos" / task, obs_mode="rgb"),
+            False,
+        )
+    cfg = MultiTaskConfig(
+        tasks=TASKS,
+        demo_root=tmp_path / "demos",
+        out=tmp_path / "mt",
+        steps=10,
+        encoder_steps=5,
+        batch_size=8,
+        eval_episodes=1,
+        wandb=False,
+        arch=PolicyArch(width=32, depth=1, heads=2),
+    )
+    summary = train_multitask(cfg, progress=False)
+    assert summary["obs_mode"] == "rgb" and summary["image_size"] == 64
+    assert summary["encoder_steps"] == 5 and summary["encoder_first_frame_error_cm"] >= 0
+    policy, meta = load_policy(tmp_path / "mt" / "checkpoint")
+    assert policy.config.image_size == 64 and policy.object_head is not None
+    assert policy.tokenizer.vocabulary == TOK.vocabulary
+    # PickCube's image-mode state (29 values: no object poses) is the larger
+    assert policy.config.state_dim == 29
+
+    view = tmp_path / "mt" / "PushCube" / "checkpoint"
+    chunked, meta = load_chunked_policy(view)
+    demos = Demos.from_record({"key": "d", "path": str(tmp_path / "demos" / "PushCube")})
+    run = PipelineConfig(demo_root=tmp_path / "demos", run_dir=tmp_path / "run", obs_mode="rgb")
+    obs, pixels = _fit_obs(run, demos, chunked, list(TASKS))
+    parts = [load_dataset(tmp_path / "demos" / t)[0]["pixels"] for t in TASKS]
+    expected = torch.cat([torch.as_tensor(p).reshape(-1, 64, 64, 3) for p in parts])
+    assert obs.shape[0] == pixels.shape[0] and torch.equal(pixels, expected)
+    fit_llmd(chunked, obs, meta["fingerprint"], pixels=pixels).save(tmp_path / "s.safetensors")
+    out = collect_rollouts(
+        CollectConfig(
+            ckpt=view,
+            stats=tmp_path / "s.safetensors",
+            task="PushCube",
+            suite="lang-paraphrase",
+            episodes=1,
+            out=tmp_path / "rollouts",
+            obs_mode="rgb",
+        ),
+        progress=False,
+    )
+    (episode,) = load_rollouts(out)
+    assert episode.meta["obs_mode"] == "rgb" and episode.steps["pixels"].shape[-1] == 3
+    assert bool(torch.isfinite(episode.steps["llmd"]).all())

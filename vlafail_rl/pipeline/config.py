@@ -359,6 +359,9 @@ PRESET_DESCRIPTIONS = {
     "multitask": "one instruction-conditioned policy for five tasks (docs/results-multitask.md; "
     "give it with --ckpt-root from 'vlafail train-multitask' and --demo-root): the state and "
     "language suites, 3 seeds",
+    "multitask-rgb": "the multitask preset with images: one instruction-conditioned image "
+    "policy for PickCube and PushCube (--ckpt-root from 'vlafail train-multitask' on RGB demos, "
+    "--demo-root), every image and language suite, 3 seeds",
     "rgb": "the image benchmark: PickCube and PushCube with image policies, every suite "
     "(physical and image-only), 3 seeds; hours on 2 cores",
 }
@@ -428,6 +431,19 @@ PRESETS: dict[str, PipelineConfig] = {
         collect=CollectSettings(
             calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
+        calibration=CalibrationSettings(sizes=(20,)),
+    ),
+    # The multitask preset with images: one instruction-conditioned image policy for the two
+    # tasks whose workspace camera the image policies learn from (PickCube, PushCube;
+    # docs/envs.md), trained by `vlafail train-multitask` on RGB demos; every image suite
+    # plus the language suites; 3 seeds. 60 calibration rollouts as in `rgb`.
+    "multitask-rgb": PipelineConfig(
+        tasks=("PickCube", "PushCube"),
+        run_dir=Path("runs/pipeline/multitask-rgb"),
+        obs_mode="rgb",
+        seeds=3,
+        demos=DemoSettings(num=100, workers=2),
+        collect=CollectSettings(calibration_rollouts=60, test_episodes=10, workers=2),
         calibration=CalibrationSettings(sizes=(20,)),
     ),
     # The paper-style run: defaults everywhere, plus the R = 4 ablation.

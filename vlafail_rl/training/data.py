@@ -7,7 +7,18 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDict
 
-__all__ = ["ChunkWindows"]
+__all__ = ["ChunkWindows", "encode_images"]
+
+
+def encode_images(
+    encode: Callable[[torch.Tensor], torch.Tensor], pixels: torch.Tensor, block: int = 512
+) -> torch.Tensor:
+    """``encode`` applied to ``pixels`` ``[M, S, S, 3]``, ``block`` images at a time, without
+    gradients, the results concatenated (a frozen encoder's tokens for every sample)."""
+    if block < 1:
+        raise ValueError(f"block must be >= 1, got {block}")
+    with torch.no_grad():
+        return torch.cat([encode(pixels[i : i + block]) for i in range(0, len(pixels), block)])
 
 
 class ChunkWindows:
@@ -83,12 +94,11 @@ class ChunkWindows:
         """
         if self.pixels is None:
             raise ValueError("these windows hold no images to encode")
-        if block < 1:
-            raise ValueError(f"block must be >= 1, got {block}")
-        with torch.no_grad():
-            self.image_tokens = torch.cat(
-                [encode(self.pixels[i : i + block]) for i in range(0, len(self), block)]
-            )
+        self.image_tokens = encode_images(encode, self.pixels, block)
+
+    def first_frames(self) -> torch.Tensor:
+        """The sample index of every demo's first frame (where the arm is at rest)."""
+        return torch.arange(0, len(self), self.frames_per_demo)
 
     @property
     def image_size(self) -> int:

@@ -6,7 +6,10 @@ task's paraphrased instructions (:data:`~vlafail_rl.envs.TASK_INSTRUCTIONS`, dra
 and with a fraction of its words replaced by the unknown token (``word_dropout``), so that the
 unknown token's embedding is trained and an unseen word does not throw the policy off more
 than a missing one. States are zero-padded to the largest task's; the tasks must share their
-control mode (one action space).
+control mode (one action space) and their observation mode. With RGB demos (one image side for
+all tasks) the policy gets an image encoder and trains in the single-task trainer's two stages:
+the encoder and object head first learn every task's object position from its images
+(``encoder_steps``), then they are frozen and the rest trains on the cached image tokens.
 
 It writes ``<out>/checkpoint`` (one policy) and, for the pipeline's ``--ckpt-root``, one copy
 per task under ``<out>/<task>/checkpoint`` with that task's ``summary.json`` (its ID success
@@ -32,9 +35,9 @@ from vlafail_rl.envs.instructions import instructions_of
 from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, WordTokenizer
 from vlafail_rl.training.config import MULTITASK_TASKS, MultiTaskConfig
-from vlafail_rl.training.data import ChunkWindows
+from vlafail_rl.training.data import ChunkWindows, encode_images
 from vlafail_rl.training.evaluate import evaluate_success
-from vlafail_rl.training.trainer import _make_loggers, finish_training, optimise
+from vlafail_rl.training.trainer import _make_loggers, _train_encoder, finish_training, optimise
 
 __all__ = [
     "MULTITASK_TASKS",
@@ -75,6 +78,24 @@ class MultiTaskWindows:
         self.task_index = torch.cat(
             [torch.full((len(w),), i, dtype=torch.int64) for i, w in enumerate(windows)]
         )
+        sides = {t: w.image_size for (t, _), w in zip(datasets, windows, strict=True)}
+        if len(set(sides.values())) > 1:
+            raise ValueError(
+                "the tasks' demos hold images of different sides (0: none), so one policy "
+                f"cannot read them all: {sides}"
+            )
+        self.image_size = windows[0].image_size
+        self.pixels: torch.Tensor | None = None
+        self.object_pos: torch.Tensor | None = None
+        if self.image_size:
+            self.pixels = torch.cat([w.pixels for w in windows])  # type: ignore[misc]
+            if all(w.object_pos is not None for w in windows):
+                self.object_pos = torch.cat([w.object_pos for w in windows])  # type: ignore[misc]
+        self.image_tokens: torch.Tensor | None = None
+        starts = torch.tensor([0, *[len(w) for w in windows]]).cumsum(0)[:-1]
+        self._first = torch.cat(
+            [int(s) + w.first_frames() for s, w in zip(starts, windows, strict=True)]
+        )
         texts = [instructions_of(t) if paraphrases else instructions_of(t)[:1] for t, _ in datasets]
         width = max(len(t) for t in texts)
         # [tasks, paraphrases, words]; a task with fewer paraphrases repeats its first
@@ -88,6 +109,18 @@ class MultiTaskWindows:
     def __len__(self) -> int:
         return self.obs.shape[0]
 
+    def first_frames(self) -> torch.Tensor:
+        """The sample index of every demo's first frame, over all tasks."""
+        return self._first
+
+    def cache_image_tokens(self, encode: Any, block: int = 512) -> None:
+        """Encodes every sample's image once (see
+        :meth:`~vlafail_rl.training.data.ChunkWindows.cache_image_tokens`); from then on
+        :meth:`batch` yields ``image_tokens`` in place of ``pixels``."""
+        if self.pixels is None:
+            raise ValueError("these windows hold no images to encode")
+        self.image_tokens = encode_images(encode, self.pixels, block)
+
     def per_task(self) -> dict[str, int]:
         """Training windows per task."""
         counts = torch.bincount(self.task_index, minlength=len(self.tasks))
@@ -96,7 +129,8 @@ class MultiTaskWindows:
     def batch(self, index: torch.Tensor, gen: torch.Generator) -> dict[str, torch.Tensor]:
         """Samples ``index`` with an instruction each (paraphrase and dropped words drawn
         from ``gen``); ``obs`` ends with an empty instruction field, ``text_ids`` holds the
-        tokens."""
+        tokens; with images, also ``pixels`` (or, once cached, ``image_tokens``) and
+        ``object_pos``."""
         task = self.task_index[index]
         para = (torch.rand(index.shape[0], generator=gen) * self.counts[task]).long()
         ids = self.ids[task, para]
@@ -105,25 +139,37 @@ class MultiTaskWindows:
             ids = torch.where(drop & (ids != PAD), torch.full_like(ids, UNK), ids)
         state = self.obs[index]
         field = state.new_zeros(state.shape[0], INSTRUCTION_BYTES)
-        return {"obs": torch.cat([state, field], 1), "action": self.chunks[index], "text_ids": ids}
+        out = {"obs": torch.cat([state, field], 1), "action": self.chunks[index], "text_ids": ids}
+        if self.image_tokens is not None:
+            out["image_tokens"] = self.image_tokens[index]
+        elif self.pixels is not None:
+            out["pixels"] = self.pixels[index]
+        if self.object_pos is not None:
+            out["object_pos"] = self.object_pos[index]
+        return out
 
 
-def _datasets(cfg: MultiTaskConfig) -> list[tuple[str, Any]]:
-    out, modes = [], {}
+def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str]:
+    """The tasks' demo datasets and their one observation mode."""
+    out, modes, obs_modes = [], {}, {}
     for task in cfg.tasks:
         data, doc = load_dataset(Path(cfg.demo_root) / task)
         if doc["task"] != task:
             raise ValueError(f"{cfg.demo_root / task} holds {doc['task']} demos, not {task}")
-        if doc.get("obs_mode", "state") != "state":
-            raise ValueError(f"{cfg.demo_root / task}: multi-task training takes state demos")
         modes[task] = (doc["control_mode"], doc["action_dim"])
+        obs_modes[task] = doc.get("obs_mode", "state")
         out.append((task, data))
     if len(set(modes.values())) > 1:
         raise ValueError(
             "the tasks' demos have different control modes or action sizes, so one policy "
             f"cannot act for all of them: {modes}"
         )
-    return out
+    if len(set(obs_modes.values())) > 1:
+        raise ValueError(
+            "the tasks' demos have different observation modes, so one policy cannot read "
+            f"them all (make every task's demos with the same --obs-mode): {obs_modes}"
+        )
+    return out, obs_modes[cfg.tasks[0]]
 
 
 def train_multitask(cfg: MultiTaskConfig, progress: bool = True) -> dict[str, Any]:
@@ -137,24 +183,30 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    datasets = _datasets(cfg)
+    datasets, obs_mode = _datasets(cfg)
     every = [text for t in cfg.tasks for text in instructions_of(t)]
     tokenizer = WordTokenizer.build(every, cfg.max_words)
     windows = MultiTaskWindows(
         datasets, cfg.arch.chunk_length, tokenizer, cfg.paraphrases, cfg.word_dropout
     )
-    arch = {k: v for k, v in asdict(cfg.arch).items() if k not in ("image_pool", "object_head")}
+    arch = asdict(cfg.arch)
+    if windows.image_size:  # the object head needs the demos' object positions
+        arch["object_head"] = bool(arch["object_head"] and windows.object_pos is not None)
+    else:  # image settings mean nothing to a state policy (and its checkpoint keeps none)
+        del arch["image_pool"], arch["object_head"]
     config = FlowPolicyConfig(
         obs_dim=windows.state_dim + INSTRUCTION_BYTES,
         action_dim=windows.chunks.shape[-1],
+        image_size=windows.image_size,
         vocabulary=tokenizer.vocabulary,
         max_words=cfg.max_words,
         **arch,
     )
     policy = FlowPolicy(config, Normalizer.fit(windows.obs, windows.chunks))
     logger.info(
-        "multi-task training on %s: %d windows %s, vocabulary of %d words",
+        "multi-task training on %s (%s): %d windows %s, vocabulary of %d words",
         ", ".join(cfg.tasks),
+        obs_mode if not windows.image_size else f"{obs_mode}, {windows.image_size} px",
         len(windows),
         windows.per_task(),
         len(tokenizer.vocabulary),
@@ -163,6 +215,12 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     cfg.out.mkdir(parents=True, exist_ok=True)
     loggers = _make_loggers(cfg)
     start = time.perf_counter()
+    # as for one task: the encoder first learns where each task's object is, then is frozen
+    encoder: dict[str, float] = {}
+    encoder_stage = bool(cfg.encoder_steps and policy.object_head is not None)
+    if encoder_stage:
+        encoder = _train_encoder(policy, windows, cfg, gen, loggers, progress)
+    offset = cfg.encoder_steps if encoder_stage else 0
 
     def batches() -> dict[str, torch.Tensor]:
         idx = torch.randint(len(windows), (cfg.batch_size,), generator=gen)
@@ -172,7 +230,9 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         rates = [evaluate_success(model, t, episodes=cfg.eval_episodes).rate for t in cfg.tasks]
         return sum(rates) / len(rates)
 
-    ema, history = optimise(policy, batches, cfg, loggers, progress, evaluate, label="multitask")
+    ema, history = optimise(
+        policy, batches, cfg, loggers, progress, evaluate, offset, label="multitask"
+    )
     train_seconds = time.perf_counter() - start
     success = {
         t: evaluate_success(ema, t, episodes=cfg.eval_episodes, progress=progress)
@@ -188,8 +248,10 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         "id_success": {t: r.rate for t, r in success.items()},
         "eval_episodes": cfg.eval_episodes,
         "control_mode": dict(_control_modes(cfg)),
-        "obs_mode": "state",
-        "image_size": 0,
+        "obs_mode": obs_mode,
+        "image_size": windows.image_size,
+        "encoder_steps": offset,
+        **encoder,
         "paraphrases": cfg.paraphrases,
         "word_dropout": cfg.word_dropout,
     }

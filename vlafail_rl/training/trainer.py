@@ -167,7 +167,7 @@ def _build_policy(cfg: TrainConfig, data: Any, doc: dict) -> FlowPolicy:
 
 def _train_encoder(
     policy: FlowPolicy,
-    windows: ChunkWindows,
+    windows: Any,
     cfg: TrainConfig,
     gen: torch.Generator,
     loggers: list[Any],
@@ -175,7 +175,9 @@ def _train_encoder(
 ) -> dict[str, float]:
     """The encoder stage of an image policy: its image encoder and object head trained alone
     to read the demos' object positions from their images, then frozen, and every window's
-    image token computed once for the policy stage.
+    image token computed once for the policy stage. ``windows`` is a
+    :class:`~vlafail_rl.training.data.ChunkWindows` or a multi-task one (``pixels``,
+    ``object_pos``, ``cache_image_tokens``, ``image_tokens`` and ``first_frames``).
 
     Returns the stage's seconds and the frozen head's mean error (x and y, cm) at the first
     frame of each demo, where the arm is at rest and only the object says where it is (on the
@@ -205,7 +207,7 @@ def _train_encoder(
     head.requires_grad_(False)
     windows.cache_image_tokens(encoder)
     assert windows.image_tokens is not None
-    first = torch.arange(0, len(windows), windows.frames_per_demo)
+    first = windows.first_frames()
     with torch.no_grad():
         predicted = head(windows.image_tokens[first, 0]) / 10.0
     error = (predicted - windows.object_pos[first])[:, :2].abs().mean() * 100.0

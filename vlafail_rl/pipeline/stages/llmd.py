@@ -119,24 +119,26 @@ def _fit_obs(
 
     from vlafail_rl.data.demos import load_dataset
 
+    def images(data: Any) -> Any:  # an image policy: the demos' images too
+        if "pixels" not in policy.in_keys:
+            return None
+        pix = torch.as_tensor(data["pixels"])
+        return pix.reshape(-1, *pix.shape[2:])
+
     if tasks is None:
         data, _ = load_dataset(demos.path)
-        obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1])
-        pixels = None
-        if "pixels" in policy.in_keys:  # an image policy: the demos' images too
-            pix = torch.as_tensor(data["pixels"])
-            pixels = pix.reshape(-1, *pix.shape[2:])
-        return obs, pixels
+        return torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1]), images(data)
     from vlafail_rl.policies.interface import conditioning_of
     from vlafail_rl.training.multitask import conditioned_demo_obs
 
     cond = conditioning_of(policy)
-    parts = []
+    parts, pixels = [], []
     for t, path in _demo_paths(cfg, demos, tasks).items():
         data, _ = load_dataset(path)
         obs = torch.as_tensor(data["obs"]).reshape(-1, data["obs"].shape[-1]).float()
         parts.append(conditioned_demo_obs(t, obs, cond))
-    return torch.cat(parts), None
+        pixels.append(images(data))
+    return torch.cat(parts), None if pixels[0] is None else torch.cat(pixels)
 
 
 def _fit(
