@@ -14,10 +14,17 @@ Usage::
     .venv/bin/python scripts/run_multitask.py --pipeline.collect.noise parallel \\
         --pipeline.run-dir runs/pipeline/multitask-parallel \\
         --docs docs/results-multitask-parallel.md ...       # actions from fresh noise
+    .venv/bin/python scripts/run_multitask.py --rgb --pipeline.ckpt-root runs/multitask-rgb \
+        --pipeline.demo-root data/demos-rgb                  # the image policy
+
+``--rgb`` (first) starts from the ``multitask-rgb`` preset instead (one image policy for
+PickCube and PushCube, every image and language suite) and publishes
+``docs/results-multitask-rgb.md``.
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -26,11 +33,14 @@ from run_benchmark import Args, main
 from vlafail_rl.pipeline import PRESETS
 
 if __name__ == "__main__":
+    rgb = sys.argv[1:2] == ["--rgb"]
+    name = "multitask-rgb" if rgb else "multitask"
     main(
+        sys.argv[2:] if rgb else sys.argv[1:],
         default=Args(
-            pipeline=replace(PRESETS["multitask"]),
-            docs=Path("docs/results-multitask.md"),
+            pipeline=replace(PRESETS[name]),
+            docs=Path(f"docs/results-{name}.md"),
             overhead=False,
-            command="scripts/run_multitask.py",
-        )
+            command="scripts/run_multitask.py" + (" --rgb" if rgb else ""),
+        ),
     )

@@ -4,6 +4,7 @@ tiny real run (motion-planned demos, training, simulator rollouts, the pipeline)
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -232,6 +233,13 @@ def test_a_tiny_rgb_multitask_run_trains_one_image_policy_and_fits_llmd_on_its_i
     assert policy.tokenizer.vocabulary == TOK.vocabulary
     # PickCube's image-mode state (29 values: no object poses) is the larger
     assert policy.config.state_dim == 29
+    # one task's demos with images and the other's without: refused, naming both modes
+    mixed = tmp_path / "mixed"
+    generate_demos(DemoConfig(task="PushCube", num=1, out_dir=mixed / "PushCube"), False)
+    (mixed / "PickCube").symlink_to(tmp_path / "demos" / "PickCube")
+    bad = replace(cfg, demo_root=mixed, out=tmp_path / "bad")
+    with pytest.raises(ValueError, match=r"'PickCube': 'rgb', 'PushCube': 'state'"):
+        train_multitask(bad, progress=False)
 
     view = tmp_path / "mt" / "PushCube" / "checkpoint"
     chunked, meta = load_chunked_policy(view)
