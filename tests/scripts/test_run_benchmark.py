@@ -57,3 +57,16 @@ def test_run_multitask_starts_from_the_multitask_preset():
     assert "docs/results-multitask.md" in flat
     assert "(default: runs/pipeline/multitask)" in flat  # the preset's run folder
     assert "PickCube PushCube PullCube StackCube PlaceSphere" in flat
+
+
+def test_run_multitask_rgb_starts_from_the_multitask_rgb_preset():
+    import subprocess
+
+    script = SCRIPT.with_name("run_multitask.py")
+    out = subprocess.run(
+        [sys.executable, str(script), "--rgb", "--help"], capture_output=True, text=True, check=True
+    ).stdout
+    flat = " ".join(out.replace("│", " ").split())
+    assert "docs/results-multitask-rgb.md" in flat
+    assert "(default: runs/pipeline/multitask-rgb)" in flat
+    assert "scripts/run_multitask.py --rgb" in flat  # the command the page names
