@@ -20,13 +20,16 @@ import torch
 
 from vlafail_rl.envs import SUITES, list_suites
 from vlafail_rl.policies import load_policy
+from vlafail_rl.policies.checkpoint import trained_control_mode
 from vlafail_rl.training import evaluate_success
 
 
 def _one(ckpt: str, task: str, suite: str, episodes: int, noise: str) -> tuple[str, int]:
     torch.set_num_threads(1)
-    policy, _ = load_policy(ckpt)
-    return suite, evaluate_success(policy, task, suite, episodes=episodes, noise=noise).successes
+    policy, meta = load_policy(ckpt)
+    mode = trained_control_mode(meta, task)
+    rate = evaluate_success(policy, task, suite, episodes=episodes, noise=noise, control_mode=mode)
+    return suite, rate.successes
 
 
 def main() -> None:

@@ -99,3 +99,57 @@ def test_train_config_validation(demos, tmp_path):
             TrainConfig(task="PushCube", data=demos, out=tmp_path, steps=1, wandb=False),
             progress=False,
         )
+
+
+def test_a_policy_trained_in_another_control_mode_is_evaluated_and_collected_in_it(tmp_path):
+    """Demos made with --control-mode pd_ee_delta_pose (7 action dimensions, PickCube's
+    default is pd_ee_delta_pos with 4): the trainer's evaluation and a scored collection run
+    the env in the demos' mode (before, both ran the task's default and refused the chunk)."""
+    from vlafail_rl.data.config import CollectConfig
+    from vlafail_rl.data.rollouts import collect_rollouts, load_rollouts
+    from vlafail_rl.policies.checkpoint import trained_control_mode
+
+    data = generate_demos(
+        DemoConfig(
+            task="PickCube", num=1, out_dir=tmp_path / "demos", control_mode="pd_ee_delta_pose"
+        ),
+        progress=False,
+    )
+    cfg = TrainConfig(
+        task="PickCube",
+        data=data,
+        out=tmp_path / "run",
+        steps=5,
+        batch_size=8,
+        eval_episodes=1,
+        wandb=False,
+        arch=PolicyArch(width=32, depth=1, heads=2),
+    )
+    summary = train(cfg, progress=False)
+    assert summary["control_mode"] == "pd_ee_delta_pose" and summary["eval_episodes"] == 1
+    ckpt = tmp_path / "run" / "checkpoint"
+    policy, meta = load_policy(ckpt)
+    assert policy.config.action_dim == 7
+    assert trained_control_mode(meta, "PickCube") == "pd_ee_delta_pose"
+    stats = fit_llmd_from_files(ckpt, data, out=tmp_path / "stats.safetensors", progress=False)
+    out = collect_rollouts(
+        CollectConfig(ckpt=ckpt, stats=stats, episodes=1, out=tmp_path / "r"), progress=False
+    )
+    (episode,) = load_rollouts(out)
+    assert episode.steps["chunk"].shape[-1] == 7
+    assert bool(torch.isfinite(episode.steps["acc"]).all())
+
+
+def test_trained_control_mode_reads_one_mode_or_one_per_task():
+    from vlafail_rl.policies.checkpoint import trained_control_mode
+
+    assert trained_control_mode({"control_mode": "pd_ee_delta_pose"}, "PickCube") == (
+        "pd_ee_delta_pose"
+    )
+    both = {"control_mode": {"PickCube": "pd_ee_delta_pos", "PushCube": "pd_ee_delta_pos"}}
+    assert trained_control_mode(both, "PushCube") == "pd_ee_delta_pos"
+    assert trained_control_mode({}, "PickCube") is None  # a foreign checkpoint: the default
+    with pytest.raises(ValueError, match=r"acts on \['PickCube', 'PushCube'\], not 'StackCube'"):
+        trained_control_mode(both, "StackCube")
+    with pytest.raises(ValueError, match="must be a str or a dict, got 7"):
+        trained_control_mode({"control_mode": 7}, "PickCube")

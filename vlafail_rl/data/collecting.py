@@ -42,6 +42,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
         obs_mode=c["obs_mode"],
         render_backend="cpu" if c["obs_mode"] == "rgb" else "none",
         conditioning=c.get("conditioning"),
+        control_mode=c.get("control_mode"),
     )  # task and suite travel as specs: workers need not know the user's registrations
     # The driver loads and checks the statistics and thresholds once and ships the objects,
     # so workers (Ray nodes included) need no shared file system and read no file.

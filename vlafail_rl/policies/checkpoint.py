@@ -27,7 +27,7 @@ from vlafail_rl._io import (
 from vlafail_rl.policies.flow import FlowPolicy, FlowPolicyConfig
 from vlafail_rl.policies.normalizer import Normalizer
 
-__all__ = ["checkpoint_fingerprint", "load_policy", "save_policy"]
+__all__ = ["checkpoint_fingerprint", "load_policy", "save_policy", "trained_control_mode"]
 
 CHECKPOINT_FORMAT = "vlafail-flow-policy"
 _FILES = ("model.safetensors", "normalizer.safetensors", "config.json")
@@ -99,3 +99,24 @@ def load_policy(path: str | Path, device: str = "cpu") -> tuple[FlowPolicy, dict
     meta = dict(doc.get("meta") or {})
     meta["fingerprint"] = checkpoint_fingerprint(path)
     return policy.to(device).eval(), meta
+
+
+def trained_control_mode(meta: dict[str, Any], task: str) -> str | None:
+    """The control mode a checkpoint's policy acts in on ``task``: its metadata's
+    ``control_mode`` (one mode, or one per task for a multi-task policy); None where the
+    metadata names none (a foreign checkpoint), which leaves the task's default.
+
+    Raises:
+        ValueError: if a multi-task checkpoint names modes for other tasks only.
+    """
+    mode = meta.get("control_mode")
+    if mode is None or isinstance(mode, str):
+        return mode
+    if isinstance(mode, dict):
+        if task not in mode:
+            raise ValueError(
+                f"the checkpoint's policy acts on {sorted(mode)}, not {task!r} (its control "
+                f"modes: {mode})"
+            )
+        return str(mode[task])
+    raise ValueError(f"a checkpoint's control_mode must be a str or a dict, got {mode!r}")

@@ -149,8 +149,8 @@ class MultiTaskWindows:
         return out
 
 
-def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str]:
-    """The tasks' demo datasets and their one observation mode."""
+def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str, str]:
+    """The tasks' demo datasets, their one observation mode and their one control mode."""
     out, modes, obs_modes = [], {}, {}
     for task in cfg.tasks:
         data, doc = load_dataset(Path(cfg.demo_root) / task)
@@ -169,7 +169,7 @@ def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str]:
             "the tasks' demos have different observation modes, so one policy cannot read "
             f"them all (make every task's demos with the same --obs-mode): {obs_modes}"
         )
-    return out, obs_modes[cfg.tasks[0]]
+    return out, obs_modes[cfg.tasks[0]], modes[cfg.tasks[0]][0]
 
 
 def train_multitask(cfg: MultiTaskConfig, progress: bool = True) -> dict[str, Any]:
@@ -183,7 +183,7 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    datasets, obs_mode = _datasets(cfg)
+    datasets, obs_mode, control_mode = _datasets(cfg)
     every = [text for t in cfg.tasks for text in instructions_of(t)]
     tokenizer = WordTokenizer.build(every, cfg.max_words)
     windows = MultiTaskWindows(
@@ -226,18 +226,19 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         idx = torch.randint(len(windows), (cfg.batch_size,), generator=gen)
         return windows.batch(idx, gen)
 
+    def success(model: FlowPolicy, task: str, show: bool = False) -> Any:
+        return evaluate_success(
+            model, task, episodes=cfg.eval_episodes, progress=show, control_mode=control_mode
+        )
+
     def evaluate(model: FlowPolicy) -> float:
-        rates = [evaluate_success(model, t, episodes=cfg.eval_episodes).rate for t in cfg.tasks]
-        return sum(rates) / len(rates)
+        return sum(success(model, t).rate for t in cfg.tasks) / len(cfg.tasks)
 
     ema, history = optimise(
         policy, batches, cfg, loggers, progress, evaluate, offset, label="multitask"
     )
     train_seconds = time.perf_counter() - start
-    success = {
-        t: evaluate_success(ema, t, episodes=cfg.eval_episodes, progress=progress)
-        for t in cfg.tasks
-    }
+    rates = {t: success(ema, t, progress) for t in cfg.tasks}
     meta = {
         "task": "multitask",
         "tasks": list(cfg.tasks),
@@ -245,9 +246,9 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         "train_steps": cfg.steps,
         "train_seconds": train_seconds,
         "windows": windows.per_task(),
-        "id_success": {t: r.rate for t, r in success.items()},
+        "id_success": {t: r.rate for t, r in rates.items()},
         "eval_episodes": cfg.eval_episodes,
-        "control_mode": dict(_control_modes(cfg)),
+        "control_mode": {t: control_mode for t in cfg.tasks},  # the demos' (one for all)
         "obs_mode": obs_mode,
         "image_size": windows.image_size,
         "encoder_steps": offset,
@@ -257,7 +258,7 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     }
     ckpt = cfg.out / "checkpoint"
     fingerprint = save_policy(ema, ckpt, meta)
-    for task, rate in success.items():
+    for task, rate in rates.items():
         view = cfg.out / task
         if (view / "checkpoint").exists():
             shutil.rmtree(view / "checkpoint")
@@ -274,12 +275,6 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         }
         atomic_write_text(view / "summary.json", json.dumps(task_summary, indent=2) + "\n")
     return finish_training(cfg, meta, ckpt, fingerprint, history, loggers)
-
-
-def _control_modes(cfg: MultiTaskConfig) -> list[tuple[str, str]]:
-    from vlafail_rl.envs import get_task
-
-    return [(t, get_task(t).control_mode) for t in cfg.tasks]
 
 
 def conditioned_demo_obs(task: str, obs: torch.Tensor, conditioning: Conditioning) -> torch.Tensor:

@@ -310,12 +310,16 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
     def batches() -> dict[str, torch.Tensor]:
         return windows.batch(torch.randint(len(windows), (cfg.batch_size,), generator=gen))
 
+    mode = doc["control_mode"]  # evaluated in the demos' control mode, which it acts in
+
     def evaluate(model: FlowPolicy) -> float:
-        return evaluate_success(model, cfg.task, episodes=cfg.eval_episodes).rate
+        return evaluate_success(model, cfg.task, episodes=cfg.eval_episodes, control_mode=mode).rate
 
     ema, history = optimise(policy, batches, cfg, loggers, progress, evaluate, offset)
     train_seconds = time.perf_counter() - start
-    final = evaluate_success(ema, cfg.task, episodes=cfg.eval_episodes, progress=progress)
+    final = evaluate_success(
+        ema, cfg.task, episodes=cfg.eval_episodes, progress=progress, control_mode=mode
+    )
     _log(loggers, {"eval/id_success": final.rate}, offset + cfg.steps)
     meta = {
         "task": cfg.task,
