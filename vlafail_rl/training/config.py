@@ -111,8 +111,9 @@ class TrainConfig:
 
 
 MULTITASK_TASKS = ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere")
-"""The benchmark's tasks that share a control mode (``pd_ee_delta_pos``); LiftPegUpright acts
-in ``pd_ee_delta_pose`` (7 action dimensions) and so cannot share their policy."""
+"""The benchmark's tasks whose demos share their default control mode (``pd_ee_delta_pos``).
+LiftPegUpright's default is ``pd_ee_delta_pose`` (7 action dimensions): one policy for all six
+needs every task's demos made in that mode (``vlafail demos --control-mode pd_ee_delta_pose``)."""
 
 
 @dataclass
