@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import torch
 from tensordict import TensorDict
 
-__all__ = ["ChunkWindows", "encode_images"]
+__all__ = ["ChunkWindows", "encode_images", "image_samples"]
 
 
 def encode_images(
@@ -109,11 +110,18 @@ class ChunkWindows:
         return self.obs.shape[0]
 
     def batch(self, index: torch.Tensor) -> dict[str, torch.Tensor]:
-        out = {"obs": self.obs[index], "action": self.chunks[index]}
-        if self.image_tokens is not None:
-            out["image_tokens"] = self.image_tokens[index]
-        elif self.pixels is not None:
-            out["pixels"] = self.pixels[index]
-        if self.object_pos is not None:
-            out["object_pos"] = self.object_pos[index]
-        return out
+        return {"obs": self.obs[index], "action": self.chunks[index], **image_samples(self, index)}
+
+
+def image_samples(windows: Any, index: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The image part of samples ``index`` of windows with ``pixels``, ``image_tokens`` and
+    ``object_pos`` attributes (each None where absent): the cached tokens in place of the
+    images once there are any, and the object positions (empty for state windows)."""
+    out = {}
+    if windows.image_tokens is not None:
+        out["image_tokens"] = windows.image_tokens[index]
+    elif windows.pixels is not None:
+        out["pixels"] = windows.pixels[index]
+    if windows.object_pos is not None:
+        out["object_pos"] = windows.object_pos[index]
+    return out

@@ -35,7 +35,7 @@ from vlafail_rl.envs.instructions import instructions_of
 from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, WordTokenizer
 from vlafail_rl.training.config import MULTITASK_TASKS, MultiTaskConfig
-from vlafail_rl.training.data import ChunkWindows, encode_images
+from vlafail_rl.training.data import ChunkWindows, encode_images, image_samples
 from vlafail_rl.training.evaluate import evaluate_success
 from vlafail_rl.training.trainer import _make_loggers, _train_encoder, finish_training, optimise
 
@@ -140,13 +140,7 @@ class MultiTaskWindows:
         state = self.obs[index]
         field = state.new_zeros(state.shape[0], INSTRUCTION_BYTES)
         out = {"obs": torch.cat([state, field], 1), "action": self.chunks[index], "text_ids": ids}
-        if self.image_tokens is not None:
-            out["image_tokens"] = self.image_tokens[index]
-        elif self.pixels is not None:
-            out["pixels"] = self.pixels[index]
-        if self.object_pos is not None:
-            out["object_pos"] = self.object_pos[index]
-        return out
+        return {**out, **image_samples(self, index)}
 
 
 def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str, str]:
