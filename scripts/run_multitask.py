@@ -16,10 +16,14 @@ Usage::
         --docs docs/results-multitask-parallel.md ...       # actions from fresh noise
     .venv/bin/python scripts/run_multitask.py --rgb --pipeline.ckpt-root runs/multitask-rgb \
         --pipeline.demo-root data/demos-rgb                  # the image policy
+    .venv/bin/python scripts/run_multitask.py --six --pipeline.ckpt-root runs/multitask6 \
+        --pipeline.demo-root data/demos-pose                 # all six tasks
 
 ``--rgb`` (first) starts from the ``multitask-rgb`` preset instead (one image policy for
 PickCube and PushCube, every image and language suite) and publishes
-``docs/results-multitask-rgb.md``.
+``docs/results-multitask-rgb.md``; ``--six`` (first) from the ``multitask6`` preset (one
+policy for all six tasks, trained on demos in ``pd_ee_delta_pose``) and publishes
+``docs/results-multitask6.md``.
 """
 
 from __future__ import annotations
@@ -32,15 +36,17 @@ from run_benchmark import Args, main
 
 from vlafail_rl.pipeline import PRESETS
 
+VARIANTS = {"--rgb": "multitask-rgb", "--six": "multitask6"}
+
 if __name__ == "__main__":
-    rgb = sys.argv[1:2] == ["--rgb"]
-    name = "multitask-rgb" if rgb else "multitask"
+    variant = sys.argv[1] if sys.argv[1:2] and sys.argv[1] in VARIANTS else None
+    name = VARIANTS.get(variant or "", "multitask")
     main(
-        sys.argv[2:] if rgb else sys.argv[1:],
+        sys.argv[2:] if variant else sys.argv[1:],
         default=Args(
             pipeline=replace(PRESETS[name]),
             docs=Path(f"docs/results-{name}.md"),
             overhead=False,
-            command="scripts/run_multitask.py" + (" --rgb" if rgb else ""),
+            command="scripts/run_multitask.py" + (f" {variant}" if variant else ""),
         ),
     )

@@ -64,3 +64,13 @@ def test_multitask_rgb_runs_every_image_suite_and_the_language_suites():
         language = [s for s in suites if SUITES[s].family == "language"]
         assert len(language) == 5 and {"jpeg", "camera-orbit", "robot-init"} <= set(suites)
         assert set(suites) - set(language) == set(list_suites(task, "rgb"))
+
+
+def test_multitask6_runs_the_six_tasks_with_the_state_and_language_suites():
+    cfg = PRESETS["multitask6"]
+    assert set(cfg.tasks) == set(PRESETS["full"].tasks) and cfg.obs_mode == "state"
+    for task in cfg.tasks:
+        suites = _suites(cfg, task, True)
+        language = [s for s in suites if SUITES[s].family == "language"]
+        assert len(language) == 5
+        assert {SUITES[s].family for s in suites} == {"id", "language", *STATE_PRESET_FAMILIES}

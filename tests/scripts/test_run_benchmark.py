@@ -7,6 +7,8 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "run_benchmark.py"
 
 
@@ -59,14 +61,15 @@ def test_run_multitask_starts_from_the_multitask_preset():
     assert "PickCube PushCube PullCube StackCube PlaceSphere" in flat
 
 
-def test_run_multitask_rgb_starts_from_the_multitask_rgb_preset():
+@pytest.mark.parametrize(("flag", "preset"), [("--rgb", "multitask-rgb"), ("--six", "multitask6")])
+def test_run_multitask_variants_start_from_their_preset(flag, preset):
     import subprocess
 
     script = SCRIPT.with_name("run_multitask.py")
     out = subprocess.run(
-        [sys.executable, str(script), "--rgb", "--help"], capture_output=True, text=True, check=True
+        [sys.executable, str(script), flag, "--help"], capture_output=True, text=True, check=True
     ).stdout
     flat = " ".join(out.replace("│", " ").split())
-    assert "docs/results-multitask-rgb.md" in flat
-    assert "(default: runs/pipeline/multitask-rgb)" in flat
-    assert "scripts/run_multitask.py --rgb" in flat  # the command the page names
+    assert f"docs/results-{preset}.md" in flat
+    assert f"(default: runs/pipeline/{preset})" in flat
+    assert f"scripts/run_multitask.py {flag}" in flat  # the command the page names

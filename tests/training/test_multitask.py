@@ -53,6 +53,32 @@ def test_windows_pad_states_and_draw_each_tasks_paraphrases():
     assert torch.equal(again["text_ids"], b["text_ids"])
 
 
+def test_task_sampling_draws_every_task_equally_often_or_by_its_windows():
+    # PickCube has 40 windows, PushCube 4
+    w = MultiTaskWindows(
+        [("PickCube", _data(4, 10, 3, 4, 1)), ("PushCube", _data(1, 4, 2, 4, 2))], 3, TOK
+    )
+    n = 20000
+    by_windows = w.sample(n, torch.Generator().manual_seed(0))
+    by_tasks = w.sample(n, torch.Generator().manual_seed(0), "tasks")
+    for idx in (by_windows, by_tasks):
+        assert idx.dtype == torch.int64 and int(idx.min()) >= 0 and int(idx.max()) < len(w)
+    # the same draws as the trainer made before the option existed
+    assert torch.equal(
+        by_windows, torch.randint(len(w), (n,), generator=torch.Generator().manual_seed(0))
+    )
+    share = lambda idx: float((w.task_index[idx] == 1).double().mean())  # noqa: E731
+    assert abs(share(by_windows) - 4 / 44) < 0.01  # PushCube as often as its windows
+    assert abs(share(by_tasks) - 0.5) < 0.015  # as often as PickCube
+    # within a task, every window equally often (brute force over PushCube's four)
+    pushed = torch.bincount(by_tasks[w.task_index[by_tasks] == 1] - 40, minlength=4)
+    assert pushed.shape == (4,) and float(pushed.min()) > 0.2 * float(pushed.sum())
+    picked = torch.bincount(by_tasks[w.task_index[by_tasks] == 0], minlength=40)
+    assert int((picked > 0).sum()) == 40
+    with pytest.raises(ValueError, match="by must be 'windows' or 'tasks', got 'task'"):
+        w.sample(3, torch.Generator(), "task")
+
+
 def test_word_dropout_replaces_words_only():
     w = MultiTaskWindows([("PickCube", _data(4, 50, 3, 4, 0))], 3, TOK, word_dropout=0.5)
     b = w.batch(torch.arange(len(w)), torch.Generator().manual_seed(1))
@@ -84,6 +110,8 @@ def test_bad_multitask_configs_are_refused(tmp_path):
         MultiTaskConfig(tasks=TASKS, word_dropout=1.5, out=tmp_path / "b")
     with pytest.raises(ValueError, match="distinct tasks"):
         MultiTaskConfig(tasks=("PickCube", "PickCube"), out=tmp_path / "c")
+    with pytest.raises(ValueError, match="task_sampling must be 'windows' or 'tasks', got 'x'"):
+        MultiTaskConfig(tasks=TASKS, task_sampling="x", out=tmp_path / "d")  # type: ignore[arg-type]
 
 
 @pytest.mark.slow

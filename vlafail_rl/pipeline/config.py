@@ -359,6 +359,9 @@ PRESET_DESCRIPTIONS = {
     "multitask": "one instruction-conditioned policy for five tasks (docs/results-multitask.md; "
     "give it with --ckpt-root from 'vlafail train-multitask' and --demo-root): the state and "
     "language suites, 3 seeds",
+    "multitask6": "the multitask preset over all six tasks (docs/results-multitask6.md): one "
+    "policy trained on every task's demos in pd_ee_delta_pose, the state and language suites, "
+    "3 seeds",
     "multitask-rgb": "the multitask preset with images: one instruction-conditioned image "
     "policy for PickCube and PushCube (--ckpt-root from 'vlafail train-multitask' on RGB demos, "
     "--demo-root), every image and language suite, 3 seeds",
@@ -426,6 +429,20 @@ PRESETS: dict[str, PipelineConfig] = {
     "multitask": PipelineConfig(
         tasks=MULTITASK_TASKS,  # what `vlafail train-multitask` trains on
         run_dir=Path("runs/pipeline/multitask"),
+        seeds=3,
+        demos=DemoSettings(num=100, workers=2),
+        collect=CollectSettings(
+            calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
+        ),
+        calibration=CalibrationSettings(sizes=(20,)),
+    ),
+    # One instruction-conditioned policy for all six tasks of the full benchmark
+    # (docs/results-multitask6.md). LiftPegUpright turns the peg upright, so every task's
+    # demos are made in pd_ee_delta_pose (`vlafail demos --control-mode pd_ee_delta_pose`),
+    # the one control mode all six can share; otherwise as `multitask`.
+    "multitask6": PipelineConfig(
+        tasks=("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere", "LiftPegUpright"),
+        run_dir=Path("runs/pipeline/multitask6"),
         seeds=3,
         demos=DemoSettings(num=100, workers=2),
         collect=CollectSettings(

@@ -132,6 +132,10 @@ class MultiTaskConfig(TrainConfig):
     """The fraction of training words replaced by the unknown token."""
     paraphrases: bool = True
     """Train on every paraphrase of each task (False: its ID instruction only)."""
+    task_sampling: Literal["windows", "tasks"] = "windows"
+    """How a batch draws its samples: uniformly over every task's windows (a task with longer
+    or more demos is drawn more often), or each sample's task uniformly first, then one of its
+    windows (every task equally often)."""
 
     def __post_init__(self) -> None:
         self.task = "multitask"
@@ -146,5 +150,9 @@ class MultiTaskConfig(TrainConfig):
             instructions_of(task)  # KeyError naming the tasks with instructions
         if not 0.0 <= self.word_dropout < 1.0:
             raise ValueError(f"word_dropout must lie in [0, 1), got {self.word_dropout!r}")
+        if self.task_sampling not in ("windows", "tasks"):
+            raise ValueError(
+                f"task_sampling must be 'windows' or 'tasks', got {self.task_sampling!r}"
+            )
         if self.max_words < 1:
             raise ValueError(f"max_words must be >= 1, got {self.max_words!r}")

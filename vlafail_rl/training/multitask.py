@@ -121,6 +121,21 @@ class MultiTaskWindows:
             raise ValueError("these windows hold no images to encode")
         self.image_tokens = encode_images(encode, self.pixels, block)
 
+    def sample(self, size: int, gen: torch.Generator, by: str = "windows") -> torch.Tensor:
+        """``size`` window indices drawn from ``gen``: uniformly over every window
+        (``by="windows"``), or each index's task uniformly first, then one of that task's
+        windows (``by="tasks"``: every task equally often, whatever its demos' count and
+        length)."""
+        if by == "windows":
+            return torch.randint(len(self), (size,), generator=gen)
+        if by != "tasks":
+            raise ValueError(f"by must be 'windows' or 'tasks', got {by!r}")
+        counts = torch.bincount(self.task_index, minlength=len(self.tasks))
+        starts = counts.cumsum(0) - counts  # task_index is sorted: each task's windows in a row
+        task = torch.randint(len(self.tasks), (size,), generator=gen)
+        within = (torch.rand(size, generator=gen, dtype=torch.float64) * counts[task]).long()
+        return starts[task] + within
+
     def per_task(self) -> dict[str, int]:
         """Training windows per task."""
         counts = torch.bincount(self.task_index, minlength=len(self.tasks))
@@ -217,8 +232,7 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     offset = cfg.encoder_steps if encoder_stage else 0
 
     def batches() -> dict[str, torch.Tensor]:
-        idx = torch.randint(len(windows), (cfg.batch_size,), generator=gen)
-        return windows.batch(idx, gen)
+        return windows.batch(windows.sample(cfg.batch_size, gen, cfg.task_sampling), gen)
 
     def success(model: FlowPolicy, task: str, show: bool = False) -> Any:
         return evaluate_success(
@@ -249,6 +263,7 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         **encoder,
         "paraphrases": cfg.paraphrases,
         "word_dropout": cfg.word_dropout,
+        "task_sampling": cfg.task_sampling,
     }
     ckpt = cfg.out / "checkpoint"
     fingerprint = save_policy(ema, ckpt, meta)
