@@ -373,6 +373,23 @@ PRESET_DESCRIPTIONS = {
 # (issue 24) existed: quick, default and full keep their suites (and run time) as they were.
 STATE_PRESET_FAMILIES = ("layout", "object", "scene", "sensing", "actuation")
 
+
+def _multitask_preset(tasks: tuple[str, ...], name: str) -> PipelineConfig:
+    """A state multi-task preset: 3 seeds, the state families (the language suites join them
+    for an instruction-conditioned policy), 40 calibration rollouts, 10 test rollouts per
+    suite."""
+    return PipelineConfig(
+        tasks=tasks,
+        run_dir=Path(f"runs/pipeline/{name}"),
+        seeds=3,
+        demos=DemoSettings(num=100, workers=2),
+        collect=CollectSettings(
+            calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
+        ),
+        calibration=CalibrationSettings(sizes=(20,)),
+    )
+
+
 PRESETS: dict[str, PipelineConfig] = {
     # `make demo`: PickCube end to end in minutes on a 2-core machine.
     "quick": PipelineConfig(
@@ -426,29 +443,14 @@ PRESETS: dict[str, PipelineConfig] = {
     # --demo-root; the language suites join the state families; 3 seeds. 40 calibration
     # rollouts: the calibration set is their successes (20 at 50% ID success). At least 100
     # demos per task (docs/policies.md trains on 100, StackCube 200).
-    "multitask": PipelineConfig(
-        tasks=MULTITASK_TASKS,  # what `vlafail train-multitask` trains on
-        run_dir=Path("runs/pipeline/multitask"),
-        seeds=3,
-        demos=DemoSettings(num=100, workers=2),
-        collect=CollectSettings(
-            calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
-        ),
-        calibration=CalibrationSettings(sizes=(20,)),
-    ),
+    "multitask": _multitask_preset(MULTITASK_TASKS, "multitask"),  # train-multitask's default
     # One instruction-conditioned policy for all six tasks of the full benchmark
     # (docs/results-multitask6.md). LiftPegUpright turns the peg upright, so every task's
     # demos are made in pd_ee_delta_pose (`vlafail demos --control-mode pd_ee_delta_pose`),
     # the one control mode all six can share; otherwise as `multitask`.
-    "multitask6": PipelineConfig(
-        tasks=("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere", "LiftPegUpright"),
-        run_dir=Path("runs/pipeline/multitask6"),
-        seeds=3,
-        demos=DemoSettings(num=100, workers=2),
-        collect=CollectSettings(
-            calibration_rollouts=40, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
-        ),
-        calibration=CalibrationSettings(sizes=(20,)),
+    "multitask6": _multitask_preset(
+        ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere", "LiftPegUpright"),
+        "multitask6",
     ),
     # The multitask preset with images: one instruction-conditioned image policy for the two
     # tasks whose workspace camera the image policies learn from (PickCube, PushCube;
