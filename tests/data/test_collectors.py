@@ -1,10 +1,14 @@
-"""close_collector: a script with a MultiSyncCollector over real ManiSkill workers exits."""
+"""close_collector: a script with a MultiSyncCollector over real ManiSkill workers exits;
+workers_without_sigint: a Ctrl-C while workers start is held, not lost."""
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import sys
 import textwrap
+import threading
 
 import pytest
 
@@ -87,3 +91,39 @@ def test_worker_start_methods_are_validated_and_the_fork_server_preloads():
     server = forkserver._forkserver
     if server._forkserver_pid is None:  # not started yet in this process: it will preload
         assert server._preload_modules == list(WORKER_PRELOAD)
+
+
+CHILD_REPORTS_SIGINT = (  # exit 7: the worker starts with SIGINT blocked
+    "import signal, sys; sys.exit(7 if signal.SIGINT in signal.pthread_sigmask(0, []) else 1)"
+)
+
+
+def test_a_ctrl_c_while_a_worker_is_forked_is_held_not_lost(monkeypatch):
+    """The failure prevented (a CI run): a Ctrl-C that arrived while a ``spawn`` worker was
+    being forked was discarded, since SIGINT was ignored for the fork and another thread took
+    it, and the collection ran to its end with exit 0. The Ctrl-C is sent from inside the
+    fork wrapper, so it lands in that window every time, with a second thread running as in
+    the command; the child is a real process."""
+    from multiprocessing import util
+
+    from vlafail_rl.data.collectors import workers_without_sigint
+
+    real = util.spawnv_passfds
+
+    def spawn_during_a_ctrl_c(path, args, passfds):
+        os.kill(os.getpid(), signal.SIGINT)  # what the terminal sends, mid-fork
+        return real(path, args, passfds)
+
+    monkeypatch.setattr(util, "spawnv_passfds", spawn_during_a_ctrl_c)
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait, daemon=True)  # torch's threads, in the command
+    other.start()
+    status = None
+    with pytest.raises(KeyboardInterrupt), workers_without_sigint():
+        args = [os.fsencode(a) for a in (sys.executable, "-c", CHILD_REPORTS_SIGINT)]
+        pid = util.spawnv_passfds(args[0], args, ())
+        _, status = os.waitpid(pid, 0)
+    stop.set()
+    assert status is not None and os.waitstatus_to_exitcode(status) == 7  # child: ignored
+    assert util.spawnv_passfds is spawn_during_a_ctrl_c  # the wrapper is undone
+    assert signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, set())

@@ -165,11 +165,11 @@ def workers_without_sigint() -> Iterator[None]:
     A Ctrl-C in a terminal goes to every process of the foreground group: workers that are
     still importing torch would each print a KeyboardInterrupt traceback, and a parent that
     gives up while they start leaves them failing on its removed semaphores. So within the
-    block the fork and exec of each ``spawn`` start runs with SIGINT ignored (the child
-    inherits an ignored SIGINT, since an ignored signal stays ignored across exec and Python
-    then installs no handler for it), and an interrupt of this process is held back until
-    the block ends, where it is raised as KeyboardInterrupt: the workers are started by
-    then, and the collector's shutdown stops them.
+    block the fork and exec of each ``spawn`` start runs with SIGINT blocked (the child
+    inherits the blocked signal mask across exec, so a Ctrl-C stays pending there and is
+    never delivered, and nothing in the workers unblocks it), and an interrupt of this
+    process is held back until the block ends, where it is raised as KeyboardInterrupt: the
+    workers are started by then, and the collector's shutdown stops them.
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -185,15 +185,19 @@ def workers_without_sigint() -> Iterator[None]:
 
     spawnv = util.spawnv_passfds
 
-    def spawnv_ignoring_sigint(path: Any, args: Any, passfds: Any) -> int:
-        handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    def spawnv_blocking_sigint(path: Any, args: Any, passfds: Any) -> int:
+        # Blocked in this thread, not ignored: an ignored Ctrl-C that another thread of this
+        # process (torch's, the progress bar's) dequeues is discarded, and was lost. Blocked,
+        # it reaches ``hold`` through another thread or once unblocked here, while the child
+        # inherits the blocked mask across fork and exec.
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             return spawnv(path, args, passfds)
         finally:
-            signal.signal(signal.SIGINT, handler)
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
     previous = signal.signal(signal.SIGINT, hold)
-    util.spawnv_passfds = spawnv_ignoring_sigint
+    util.spawnv_passfds = spawnv_blocking_sigint
     try:
         yield
     finally:
