@@ -398,9 +398,10 @@ PRESETS: dict[str, PipelineConfig] = {
         # 150 / 3000 gives 86%. On the same 100 demos, ID success over the trainer's 30
         # evaluation rollouts: 2500 steps at lr 3e-4 70%, 1800 at 1e-3 77%, 1200 at 1e-3
         # 67%, 2500 at batch 64 63%; over 50: 1800 at 1e-3 86%, 1500 at 1e-3 or 1.5e-3 80%,
-        # 1300 at 1.5e-3 80%, at 1e-3 78% (docs/results-quick.md).
+        # 1300 at 1.5e-3 80%, at 1e-3 78% (docs/results-quick.md). 1300 at 1.5e-3 since
+        # 2026-12-22: the training stage is half of make demo's time.
         demos=DemoSettings(num=100, workers=2),
-        train=TrainSettings(steps=1800, lr=1e-3, eval_episodes=10),
+        train=TrainSettings(steps=1300, lr=1.5e-3, eval_episodes=10),
         collect=CollectSettings(
             calibration_rollouts=30, test_episodes=10, workers=2, families=STATE_PRESET_FAMILIES
         ),
