@@ -5,7 +5,9 @@ Usage::
     .venv/bin/python scripts/eval_suites.py --ckpt runs/train/PickCube/checkpoint \
         --task PickCube --episodes 50 --workers 2
 
-Prints a Markdown table and writes ``suite_success.json`` next to the checkpoint.
+Prints a Markdown table (with, per suite, how many failed episodes met each of the task's
+own success conditions at the horizon, e.g. PickCube's ``is_grasped``) and writes
+``suite_success.json`` next to the checkpoint.
 """
 
 from __future__ import annotations
@@ -21,15 +23,15 @@ import torch
 from vlafail_rl.envs import SUITES, list_suites
 from vlafail_rl.policies import load_policy
 from vlafail_rl.policies.checkpoint import trained_control_mode
-from vlafail_rl.training import evaluate_success
+from vlafail_rl.training import SuccessRate, evaluate_success
 
 
-def _one(ckpt: str, task: str, suite: str, episodes: int, noise: str) -> tuple[str, int]:
+def _one(ckpt: str, task: str, suite: str, episodes: int, noise: str) -> tuple[str, SuccessRate]:
     torch.set_num_threads(1)
     policy, meta = load_policy(ckpt)
     mode = trained_control_mode(meta, task)
     rate = evaluate_success(policy, task, suite, episodes=episodes, noise=noise, control_mode=mode)
-    return suite, rate.successes
+    return suite, rate
 
 
 def main() -> None:
@@ -46,17 +48,24 @@ def main() -> None:
             pool.submit(_one, args.ckpt, args.task, s, args.episodes, args.noise) for s in suites
         ]
         results = dict(f.result() for f in futs)
-    rates = {s: results[s] / args.episodes for s in suites}
+    rates = {s: results[s].rate for s in suites}
     ood = [rates[s] for s in suites if s != "id"]
-    print(f"| suite | family | success ({args.episodes} rollouts) |\n|---|---|---|")
+    print(
+        f"| suite | family | success ({args.episodes} rollouts) | failed episodes meeting each "
+        "success condition at the horizon |\n|---|---|---|---|"
+    )
     for s in suites:
-        print(f"| {s} | {SUITES[s].family} | {rates[s]:.0%} |")
-    print(f"| OOD mean | | {sum(ood) / len(ood):.0%} |")
+        met = ", ".join(
+            f"{k} {n}/{results[s].failures}" for k, n in results[s].failures_meeting.items()
+        )
+        print(f"| {s} | {SUITES[s].family} | {rates[s]:.0%} | {met} |")
+    print(f"| OOD mean | | {sum(ood) / len(ood):.0%} | |")
     doc = {
         "task": args.task,
         "episodes": args.episodes,
         "noise": args.noise,
         "success": rates,
+        "failures_meeting": {s: results[s].failures_meeting for s in suites},
         "ood_mean": sum(ood) / len(ood),
     }
     (Path(args.ckpt) / "suite_success.json").write_text(json.dumps(doc, indent=2) + "\n")

@@ -566,6 +566,21 @@ class ManiSkillEnv(EnvBase):
         self.seed_next_reset(episode_seed)
         return self.reset()
 
+    def task_conditions(self) -> dict[str, torch.Tensor]:
+        """The task's own success conditions at the current state: ``{name: [num_envs] bool}``.
+
+        ManiSkill's ``evaluate()`` reports them beside ``success`` (PickCube: ``is_obj_placed``,
+        ``is_grasped``, ``is_robot_static``); which of them a failed episode met says where it
+        failed. Only its boolean entries, ``success`` and ``fail`` left out.
+        """
+        info = self._env.unwrapped.evaluate()
+        out = {}
+        for name, value in info.items():
+            value = torch.as_tensor(value)
+            if name not in ("success", "fail") and value.dtype == torch.bool:
+                out[name] = value.reshape(self.num_envs).cpu()
+        return out
+
     def chunk_positions(self, chunk: torch.Tensor, ee_pos: torch.Tensor) -> torch.Tensor:
         """Predicted absolute end-effector positions of ``chunk`` in this env's control mode."""
         return chunk_to_ee_positions(

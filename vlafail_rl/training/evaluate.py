@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -17,14 +17,35 @@ __all__ = ["SuccessRate", "evaluate_success"]
 
 @dataclass(frozen=True)
 class SuccessRate:
+    """Successes over ``episodes`` rollouts, and where the failures stopped.
+
+    ``failures_meeting`` maps each of the task's own success conditions (ManiSkill's
+    ``evaluate()`` entries, e.g. PickCube's ``is_grasped``) to the number of failed episodes
+    that met it at the horizon: all failures holding the cube, none placing it, says the
+    policy grasps but does not carry it to the goal.
+    """
+
     task: str
     suite: str
     episodes: int
     successes: int
+    failures_meeting: dict[str, int] = field(default_factory=dict)
 
     @property
     def rate(self) -> float:
         return self.successes / self.episodes
+
+    @property
+    def failures(self) -> int:
+        return self.episodes - self.successes
+
+    def describe_failures(self) -> str:
+        """One line: ``"12 of 40 failed; of them is_grasped 12, is_obj_placed 0"``."""
+        head = f"{self.failures} of {self.episodes} failed"
+        if not self.failures or not self.failures_meeting:
+            return head
+        met = ", ".join(f"{name} {n}" for name, n in self.failures_meeting.items())
+        return f"{head}; at the horizon, of them: {met}"
 
 
 def evaluate_success(
@@ -63,7 +84,9 @@ def evaluate_success(
     )
     actor = FlowPolicyActor(c, noise=noise, features=False)
     queries = env.episode_length // c.executed
+    base = getattr(env, "base_env", env)  # the ManiSkillEnv under the suite's transforms
     successes = 0
+    meeting: dict[str, int] = {}
     if hasattr(policy, "eval"):
         policy.eval()
     try:
@@ -73,7 +96,11 @@ def evaluate_success(
             td = env.reset()
             for _ in range(queries):
                 td = env.step(actor(td))["next"]
-            successes += int(torch.as_tensor(td["success"]).reshape(-1)[0])
+            success = int(torch.as_tensor(td["success"]).reshape(-1)[0])
+            successes += success
+            if not success:
+                for name, met in base.task_conditions().items():
+                    meeting[name] = meeting.get(name, 0) + int(met[0])
     finally:
         env.close()
-    return SuccessRate(task, suite, episodes, successes)
+    return SuccessRate(task, suite, episodes, successes, meeting)

@@ -279,9 +279,11 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
             "fingerprint": fingerprint,
             "id_success": rate.rate,
             "eval_episodes": rate.episodes,
+            "id_failures_meeting": rate.failures_meeting,
             "train_seconds": train_seconds,
             "multitask": str(ckpt),
         }
+        logger.info("%s ID evaluation: %s", task, rate.describe_failures())
         atomic_write_text(view / "summary.json", json.dumps(task_summary, indent=2) + "\n")
     return finish_training(cfg, meta, ckpt, fingerprint, history, loggers)
 

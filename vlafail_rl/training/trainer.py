@@ -336,7 +336,10 @@ def _train(cfg: TrainConfig, progress: bool) -> dict[str, Any]:
         "image_size": ema.config.image_size,
     }
     ckpt = cfg.out / "checkpoint"
-    return finish_training(cfg, meta, ckpt, save_policy(ema, ckpt, meta), history, loggers)
+    fingerprint = save_policy(ema, ckpt, meta)
+    logger.info("%s ID evaluation: %s", cfg.task, final.describe_failures())
+    summary = {**meta, "id_failures_meeting": final.failures_meeting}  # not in the checkpoint
+    return finish_training(cfg, summary, ckpt, fingerprint, history, loggers)
 
 
 def finish_training(
