@@ -41,15 +41,21 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--noise", default="fixed", choices=["fixed", "random"])
+    parser.add_argument("--suites", nargs="+", default=None, help="default: all of the task's")
     args = parser.parse_args()
     suites = list_suites(args.task)
+    if args.suites:
+        unknown = sorted(set(args.suites) - set(suites))
+        if unknown:
+            parser.error(f"--suites {unknown} are not suites of {args.task}: {suites}")
+        suites = [s for s in suites if s in args.suites]
     with ProcessPoolExecutor(args.workers, mp_context=get_context("spawn")) as pool:
         futs = [
             pool.submit(_one, args.ckpt, args.task, s, args.episodes, args.noise) for s in suites
         ]
         results = dict(f.result() for f in futs)
     rates = {s: results[s].rate for s in suites}
-    ood = [rates[s] for s in suites if s != "id"]
+    ood = [rates[s] for s in suites if s != "id"] or [float("nan")]
     print(
         f"| suite | family | success ({args.episodes} rollouts) | failed episodes meeting each "
         "success condition at the horizon |\n|---|---|---|---|"
