@@ -55,7 +55,8 @@ def main() -> None:
         ]
         results = dict(f.result() for f in futs)
     rates = {s: results[s].rate for s in suites}
-    ood = [rates[s] for s in suites if s != "id"] or [float("nan")]
+    ood = [rates[s] for s in suites if s != "id"]
+    ood_mean = sum(ood) / len(ood) if ood else None
     print(
         f"| suite | family | success ({args.episodes} rollouts) | failed episodes meeting each "
         "success condition at the horizon |\n|---|---|---|---|"
@@ -65,14 +66,15 @@ def main() -> None:
             f"{k} {n}/{results[s].failures}" for k, n in results[s].failures_meeting.items()
         )
         print(f"| {s} | {SUITES[s].family} | {rates[s]:.0%} | {met} |")
-    print(f"| OOD mean | | {sum(ood) / len(ood):.0%} | |")
+    if ood_mean is not None:
+        print(f"| OOD mean | | {ood_mean:.0%} | |")
     doc = {
         "task": args.task,
         "episodes": args.episodes,
         "noise": args.noise,
         "success": rates,
         "failures_meeting": {s: results[s].failures_meeting for s in suites},
-        "ood_mean": sum(ood) / len(ood),
+        "ood_mean": ood_mean,
     }
     (Path(args.ckpt) / "suite_success.json").write_text(json.dumps(doc, indent=2) + "\n")
 

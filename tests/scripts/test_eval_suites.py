@@ -29,6 +29,7 @@ def test_chosen_suites_are_evaluated_with_the_conditions_their_failures_met(ckpt
     assert met["is_obj_placed"] == 0  # a failed PickCube episode never ends placed
     row = next(line for line in done.stdout.splitlines() if line.startswith("| id |"))
     assert "is_grasped" in row and "/1" in row
+    assert "OOD mean" in done.stdout and doc["ood_mean"] == doc["success"]["heavy"]
 
 
 def test_a_suite_the_task_does_not_have_is_refused_naming_it(ckpt):
