@@ -40,7 +40,8 @@ class SuccessRate:
         return self.episodes - self.successes
 
     def describe_failures(self) -> str:
-        """One line: ``"12 of 40 failed; of them is_grasped 12, is_obj_placed 0"``."""
+        """One line, e.g. ``"12 of 40 failed; at the horizon, of them: is_grasped 12,
+        is_obj_placed 0"``."""
         head = f"{self.failures} of {self.episodes} failed"
         if not self.failures or not self.failures_meeting:
             return head
