@@ -352,7 +352,8 @@ PRESET_DESCRIPTIONS = {
     "rgb-quick": "image observations: PickCube with an image policy, the physical suites and "
     "the image-only ones (recolor, dim, camera, table colour); about 50 minutes on 2 cores",
     "quick": "what 'make demo' runs: PickCube end to end in under 10 minutes on a 2-core "
-    "machine (343-440 s of stage time on an AMD EPYC VM, python -m benchmarks.bench_demo)",
+    "machine (283 s of stage time on an AMD EPYC VM, 2026-12-22, python -m "
+    "benchmarks.bench_demo)",
     "default": "paper-style settings on one task (3000 training steps, 120 calibration "
     "rollouts, 50 test rollouts per suite)",
     "full": "the six-task benchmark of docs/results.md (3 seeds)",
