@@ -22,15 +22,22 @@ import torch
 
 from vlafail_rl.envs import SUITES, list_suites
 from vlafail_rl.policies import load_policy
-from vlafail_rl.policies.checkpoint import trained_control_mode
+from vlafail_rl.policies.checkpoint import trained_action_layout, trained_control_mode
 from vlafail_rl.training import SuccessRate, evaluate_success
 
 
 def _one(ckpt: str, task: str, suite: str, episodes: int, noise: str) -> tuple[str, SuccessRate]:
     torch.set_num_threads(1)
     policy, meta = load_policy(ckpt)
-    mode = trained_control_mode(meta, task)
-    rate = evaluate_success(policy, task, suite, episodes=episodes, noise=noise, control_mode=mode)
+    rate = evaluate_success(
+        policy,
+        task,
+        suite,
+        episodes=episodes,
+        noise=noise,
+        control_mode=trained_control_mode(meta, task),
+        action_layout=trained_action_layout(meta, task),
+    )
     return suite, rate
 
 

@@ -293,3 +293,64 @@ def test_a_tiny_rgb_multitask_run_trains_one_image_policy_and_fits_llmd_on_its_i
     (episode,) = load_rollouts(out)
     assert episode.meta["obs_mode"] == "rgb" and episode.steps["pixels"].shape[-1] == 3
     assert bool(torch.isfinite(episode.steps["llmd"]).all())
+
+
+@pytest.mark.slow
+def test_tasks_of_two_control_modes_share_one_policy_and_each_acts_in_its_own(tmp_path):
+    """PickCube's demos in pd_ee_delta_pos (4 entries), LiftPegUpright's in pd_ee_delta_pose
+    (7): one policy of 7 entries; PickCube's demo actions sit in its entries 0, 1, 2, 6, the
+    checkpoint records each task's mode and layout, and a scored PickCube collection runs its
+    env in pd_ee_delta_pos through the layout."""
+    from vlafail_rl.data.config import CollectConfig
+    from vlafail_rl.data.demos import load_dataset
+    from vlafail_rl.data.rollouts import collect_rollouts, load_rollouts
+    from vlafail_rl.envs.layout import ActionLayout
+    from vlafail_rl.policies import load_chunked_policy
+    from vlafail_rl.policies.checkpoint import trained_action_layout, trained_control_mode
+    from vlafail_rl.policies.interface import conditioning_of
+    from vlafail_rl.training import fit_llmd
+
+    tasks = ("PickCube", "LiftPegUpright")
+    for task in tasks:
+        generate_demos(DemoConfig(task=task, num=1, out_dir=tmp_path / "demos" / task), False)
+    cfg = MultiTaskConfig(
+        tasks=tasks,
+        demo_root=tmp_path / "demos",
+        out=tmp_path / "mt",
+        steps=3,
+        batch_size=8,
+        eval_episodes=1,
+        wandb=False,
+        arch=PolicyArch(width=32, depth=1, heads=2),
+    )
+    train_multitask(cfg, progress=False)
+    policy, meta = load_policy(tmp_path / "mt" / "checkpoint")
+    assert policy.config.action_dim == 7
+    assert trained_control_mode(meta, "PickCube") == "pd_ee_delta_pos"
+    assert trained_control_mode(meta, "LiftPegUpright") == "pd_ee_delta_pose"
+    layout = trained_action_layout(meta, "PickCube")
+    assert layout == ActionLayout(7, (0, 1, 2, 6))
+    assert trained_action_layout(meta, "LiftPegUpright") is None
+    # the windows hold PickCube's demo actions in those entries, zeros in the rotation ones
+    data = [(t, load_dataset(tmp_path / "demos" / t)[0]) for t in tasks]
+    windows = MultiTaskWindows(data, 16, policy.tokenizer, layouts={"PickCube": layout})
+    pick = windows.chunks[windows.task_index == 0]
+    own = MultiTaskWindows(data[:1], 16, policy.tokenizer).chunks
+    assert torch.equal(pick[..., [0, 1, 2, 6]], own) and not bool(pick[..., 3:6].any())
+
+    view = tmp_path / "mt" / "PickCube" / "checkpoint"
+    chunked, meta = load_chunked_policy(view)
+    states = torch.as_tensor(data[0][1]["obs"])
+    obs = conditioned_demo_obs(
+        "PickCube", states.reshape(-1, states.shape[-1]), conditioning_of(chunked)
+    )
+    fit_llmd(chunked, obs, meta["fingerprint"]).save(tmp_path / "stats.safetensors")
+    out = collect_rollouts(
+        CollectConfig(
+            ckpt=view, stats=tmp_path / "stats.safetensors", episodes=1, out=tmp_path / "r"
+        ),
+        progress=False,
+    )
+    (episode,) = load_rollouts(out)
+    assert episode.steps["chunk"].shape[-1] == 7  # the policy's actions are stored
+    assert bool(torch.isfinite(episode.steps["acc"]).all())

@@ -43,6 +43,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
         render_backend="cpu" if c["obs_mode"] == "rgb" else "none",
         conditioning=c.get("conditioning"),
         control_mode=c.get("control_mode"),
+        action_layout=c.get("action_layout"),
     )  # task and suite travel as specs: workers need not know the user's registrations
     # The driver loads and checks the statistics and thresholds once and ships the objects,
     # so workers (Ray nodes included) need no shared file system and read no file.

@@ -628,7 +628,7 @@ def _env_config(
     """What a worker builds one collection's env from (see :func:`_make_env`)."""
     from vlafail_rl.detectors import detectors, fail_members
     from vlafail_rl.envs import get_suite, get_task
-    from vlafail_rl.policies.checkpoint import trained_control_mode
+    from vlafail_rl.policies.checkpoint import trained_action_layout, trained_control_mode
 
     return {
         "task": get_task(meta["task"]),
@@ -646,6 +646,8 @@ def _env_config(
         "conditioning": _checked_conditioning(policy, meta["task"], cfg.suite, meta["obs_mode"]),
         # the mode the policy was trained in (demos made with --control-mode), else the task's
         "control_mode": trained_control_mode(ckpt_meta, meta["task"]),
+        # where the task's actions sit in the policy's (tasks of several modes in one policy)
+        "action_layout": trained_action_layout(ckpt_meta, meta["task"]),
     }
 
 

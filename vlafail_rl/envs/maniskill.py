@@ -46,6 +46,7 @@ from torchrl.envs import EnvBase
 
 from vlafail_rl._seeds import env_episode_seed
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
+from vlafail_rl.envs.layout import ActionLayout
 from vlafail_rl.envs.registry import SuiteSpec, TaskSpec, get_suite, get_task, register_tasks
 
 __all__ = ["ManiSkillEnv", "reset_with_fresh_contacts"]
@@ -138,6 +139,10 @@ class ManiSkillEnv(EnvBase):
         sim_backend: ``"physx_cpu"`` or ``"physx_cuda"``.
         obs_mode: ``"state"`` (flat vector) or ``"rgb"`` (camera images plus the state vector).
         control_mode: a ManiSkill control mode; defaults to the task's.
+        action_layout: the policy acts in a wider action space shared by tasks of several
+            control modes (:class:`~vlafail_rl.envs.layout.ActionLayout`): the env's actions
+            are the layout's ``width`` wide and its controller takes their ``index`` entries;
+            the others are ignored. None (the default): the control mode's own actions.
         episode_length: episode length T in control steps; defaults to the task's; must be a
             multiple of R with chunks (``horizon`` is its deprecated name).
         seed: base seed; episode ``k`` of env ``i`` is reset with a seed derived from
@@ -191,6 +196,7 @@ class ManiSkillEnv(EnvBase):
         sim_backend: str = "physx_cpu",
         obs_mode: str = "state",
         control_mode: str | None = None,
+        action_layout: ActionLayout | None = None,
         episode_length: int | None = None,
         seed: int | None = None,
         device: str | torch.device | None = None,
@@ -243,6 +249,11 @@ class ManiSkillEnv(EnvBase):
             )
         self.chunk = chunk
         self.control_mode = control_mode or self.task_spec.control_mode
+        if action_layout is not None and not isinstance(action_layout, ActionLayout):
+            raise ValueError(
+                f"action_layout must be an ActionLayout or None, got {action_layout!r}"
+            )
+        self.action_layout = action_layout
         self.episode_length = int(episode_length or self.task_spec.episode_length)
         if self.episode_length < 1:
             raise ValueError(f"episode_length must be >= 1, got {self.episode_length}")
@@ -321,6 +332,17 @@ class ManiSkillEnv(EnvBase):
         space = self._env.single_action_space
         low = torch.as_tensor(space.low, dtype=torch.float32)
         high = torch.as_tensor(space.high, dtype=torch.float32)
+        layout = self.action_layout
+        if layout is not None:
+            if layout.dim != low.numel():
+                raise ValueError(
+                    f"{self.task_spec.name} in {self.control_mode} takes {low.numel()} action "
+                    f"entries; action_layout {layout} selects {layout.dim}"
+                )
+            # the entries the controller ignores are bounded like normalised actions
+            wide_low, wide_high = -torch.ones(layout.width), torch.ones(layout.width)
+            wide_low[list(layout.index)], wide_high[list(layout.index)] = low, high
+            low, high = wide_low, wide_high
         self.action_dim = int(low.numel())
         if self.chunk is not None:
             shape = (*bs, self.chunk.chunk_length, self.action_dim)
@@ -480,6 +502,8 @@ class ManiSkillEnv(EnvBase):
         physics, info and reward calls as ``env.step``, in its order; returns ``raw=None``."""
         self._scheduled_unused = None
         action = action.to(self._env.device).reshape(self.num_envs, -1)
+        if self.action_layout is not None:
+            action = self.action_layout.select(action)
         self._elapsed += 1
         if observe:
             raw, reward, _terminated, _truncated, info = self._env.step(action)
@@ -515,9 +539,7 @@ class ManiSkillEnv(EnvBase):
         else:
             executed = actuated.reshape(self.num_envs, self.chunk.executed, self.action_dim)
         query_pos = self._env.agent.tcp.pose.p.float().to(chunk.device)
-        chunk_pos = chunk_to_ee_positions(
-            chunk, query_pos, self.control_mode, self._delta_scale.to(chunk.device)
-        )
+        chunk_pos = self.chunk_positions(chunk, query_pos)
         total = torch.zeros(self.num_envs)
         last = self.chunk.executed - 1
         for i in range(self.chunk.executed):
@@ -582,7 +604,10 @@ class ManiSkillEnv(EnvBase):
         return out
 
     def chunk_positions(self, chunk: torch.Tensor, ee_pos: torch.Tensor) -> torch.Tensor:
-        """Predicted absolute end-effector positions of ``chunk`` in this env's control mode."""
+        """Predicted absolute end-effector positions of ``chunk`` (the policy's actions) in
+        this env's control mode."""
+        if self.action_layout is not None:
+            chunk = self.action_layout.select(chunk)
         return chunk_to_ee_positions(
             chunk, ee_pos, self.control_mode, self._delta_scale.to(chunk.device)
         )
@@ -595,12 +620,20 @@ class ManiSkillEnv(EnvBase):
             "suite": self.suite_spec.name,
             "family": self.suite_spec.family,
             "control_mode": self.control_mode,
+            **self._layout_record(),
             "obs_mode": self.obs_mode,
             "sim_backend": self.sim_backend,
             "episode_length": self.episode_length,
             "end_on_success": self.end_on_success,
             "chunk": None if self.chunk is None else [self.chunk.chunk_length, self.chunk.executed],
         }
+
+    def _layout_record(self) -> dict[str, Any]:
+        """``action_layout`` for :meth:`env_config` where there is one (records of envs
+        without a layout are as they were)."""
+        if self.action_layout is None:
+            return {}
+        return {"action_layout": self.action_layout.to_json()}
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         try:

@@ -24,10 +24,17 @@ from vlafail_rl._io import (
     load_tensors,
     read_json,
 )
+from vlafail_rl.envs.layout import ActionLayout
 from vlafail_rl.policies.flow import FlowPolicy, FlowPolicyConfig
 from vlafail_rl.policies.normalizer import Normalizer
 
-__all__ = ["checkpoint_fingerprint", "load_policy", "save_policy", "trained_control_mode"]
+__all__ = [
+    "checkpoint_fingerprint",
+    "load_policy",
+    "save_policy",
+    "trained_action_layout",
+    "trained_control_mode",
+]
 
 CHECKPOINT_FORMAT = "vlafail-flow-policy"
 _FILES = ("model.safetensors", "normalizer.safetensors", "config.json")
@@ -120,3 +127,21 @@ def trained_control_mode(meta: dict[str, Any], task: str) -> str | None:
             )
         return str(mode[task])
     raise ValueError(f"a checkpoint's control_mode must be a str or a dict, got {mode!r}")
+
+
+def trained_action_layout(meta: dict[str, Any], task: str) -> ActionLayout | None:
+    """Where ``task``'s actions sit in the policy's actions: the metadata's
+    ``action_layout`` entry for the task (a multi-task policy whose tasks act in different
+    control modes, :func:`~vlafail_rl.envs.layout.shared_action_layouts`), else None (the
+    policy's actions are the control mode's own).
+
+    Raises:
+        ValueError: for a malformed entry, quoting it.
+    """
+    layouts = meta.get("action_layout")
+    if layouts is None:
+        return None
+    if not isinstance(layouts, dict):
+        raise ValueError(f"a checkpoint's action_layout must be a dict by task, got {layouts!r}")
+    doc = layouts.get(task)
+    return None if doc is None else ActionLayout.from_json(doc)

@@ -8,6 +8,7 @@ import torch
 
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs import ChunkConfig, make_env
+from vlafail_rl.envs.layout import ActionLayout
 from vlafail_rl.policies.flow import FlowPolicy, NoiseMode
 from vlafail_rl.policies.interface import ChunkedPolicy, conditioning_of
 from vlafail_rl.policies.module import FlowPolicyActor, as_chunked_policy
@@ -59,6 +60,7 @@ def evaluate_success(
     control_mode: str | None = None,
     progress: bool = False,
     render_backend: str | None = None,
+    action_layout: ActionLayout | None = None,
 ) -> SuccessRate:
     """Runs ``episodes`` fixed-horizon rollouts and counts success at the horizon.
 
@@ -68,6 +70,9 @@ def evaluate_success(
     the policy's ``image_size``; ``render_backend`` defaults to ``"cpu"`` there (SAPIEN's
     renderer on any Vulkan device, lavapipe included) and to ``"none"`` for state policies.
     Any :class:`~vlafail_rl.policies.ChunkedPolicy` works (an image policy reads ``pixels``).
+    ``control_mode`` and ``action_layout`` are the ones the policy acts in on ``task``
+    (:func:`~vlafail_rl.policies.checkpoint.trained_control_mode`,
+    :func:`~vlafail_rl.policies.checkpoint.trained_action_layout`).
     """
     c = as_chunked_policy(policy)
     obs_mode = "rgb" if "pixels" in c.in_keys else "state"
@@ -79,6 +84,7 @@ def evaluate_success(
         chunk=ChunkConfig(c.chunk_length, c.executed),
         seed=seed,
         control_mode=control_mode,
+        action_layout=action_layout,
         obs_mode=obs_mode,
         render_backend=render_backend,
         conditioning=conditioning_of(c),

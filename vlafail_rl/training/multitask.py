@@ -6,10 +6,16 @@ task's paraphrased instructions (:data:`~vlafail_rl.envs.TASK_INSTRUCTIONS`, dra
 and with a fraction of its words replaced by the unknown token (``word_dropout``), so that the
 unknown token's embedding is trained and an unseen word does not throw the policy off more
 than a missing one. States are zero-padded to the largest task's; the tasks must share their
-control mode (one action space) and their observation mode. With RGB demos (one image side for
-all tasks) the policy gets an image encoder and trains in the single-task trainer's two stages:
-the encoder and object head first learn every task's object position from its images
-(``encoder_steps``), then they are frozen and the rest trains on the cached image tokens.
+observation mode. Tasks whose demos act in different end-effector control modes share the
+widest mode's action space (:func:`~vlafail_rl.envs.layout.shared_action_layouts`: the cube
+tasks' ``pd_ee_delta_pos`` actions sit inside LiftPegUpright's ``pd_ee_delta_pose`` ones):
+each task's demo actions are embedded there, and the checkpoint records each task's mode and
+layout, so that evaluation and collection act in the mode its demos were made in.
+
+With RGB demos (one image side for all tasks) the policy gets an image encoder and trains in
+the single-task trainer's two stages: the encoder and object head first learn every task's
+object position from its images (``encoder_steps``), then they are frozen and the rest trains
+on the cached image tokens.
 
 It writes ``<out>/checkpoint`` (one policy) and, for the pipeline's ``--ckpt-root``, one copy
 per task under ``<out>/<task>/checkpoint`` with that task's ``summary.json`` (its ID success
@@ -32,6 +38,7 @@ from vlafail_rl._io import OutputLock, atomic_write_text
 from vlafail_rl._numerics import flush_denormals
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.envs.instructions import instructions_of
+from vlafail_rl.envs.layout import ActionLayout, shared_action_layouts
 from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
 from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, WordTokenizer
 from vlafail_rl.training.config import MULTITASK_TASKS, MultiTaskConfig
@@ -59,6 +66,9 @@ class MultiTaskWindows:
         tokenizer: the policy's tokenizer.
         paraphrases: per sample, one of the task's instructions (False: the first only).
         word_dropout: the probability that a word becomes the unknown token.
+        layouts: per task, where its actions sit in the policy's
+            (:class:`~vlafail_rl.envs.layout.ActionLayout`; None or missing: they are the
+            policy's own).
     """
 
     def __init__(
@@ -68,13 +78,22 @@ class MultiTaskWindows:
         tokenizer: WordTokenizer,
         paraphrases: bool = True,
         word_dropout: float = 0.0,
+        layouts: dict[str, ActionLayout | None] | None = None,
     ) -> None:
         windows = [ChunkWindows(data, chunk_length) for _, data in datasets]
+        layouts = layouts or {}
         self.state_dim = max(w.obs.shape[-1] for w in windows)
         self.obs = torch.cat(
             [torch.nn.functional.pad(w.obs, (0, self.state_dim - w.obs.shape[-1])) for w in windows]
         )
-        self.chunks = torch.cat([w.chunks for w in windows])
+        chunks = []
+        for (task, _), w in zip(datasets, windows, strict=True):
+            layout = layouts.get(task)
+            chunks.append(w.chunks if layout is None else layout.embed(w.chunks))
+        widths = {t: c.shape[-1] for (t, _), c in zip(datasets, chunks, strict=True)}
+        if len(set(widths.values())) > 1:
+            raise ValueError(f"the tasks' actions have different sizes in the policy: {widths}")
+        self.chunks = torch.cat(chunks)
         self.task_index = torch.cat(
             [torch.full((len(w),), i, dtype=torch.int64) for i, w in enumerate(windows)]
         )
@@ -158,8 +177,11 @@ class MultiTaskWindows:
         return {**out, **image_samples(self, index)}
 
 
-def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str, str]:
-    """The tasks' demo datasets, their one observation mode and their one control mode."""
+def _datasets(
+    cfg: MultiTaskConfig,
+) -> tuple[list[tuple[str, Any]], str, dict[str, str], dict[str, ActionLayout | None]]:
+    """The tasks' demo datasets, their one observation mode, each task's control mode and
+    where its actions sit in the policy's."""
     out, modes, obs_modes = [], {}, {}
     for task in cfg.tasks:
         data, doc = load_dataset(Path(cfg.demo_root) / task)
@@ -168,17 +190,13 @@ def _datasets(cfg: MultiTaskConfig) -> tuple[list[tuple[str, Any]], str, str]:
         modes[task] = (doc["control_mode"], doc["action_dim"])
         obs_modes[task] = doc.get("obs_mode", "state")
         out.append((task, data))
-    if len(set(modes.values())) > 1:
-        raise ValueError(
-            "the tasks' demos have different control modes or action sizes, so one policy "
-            f"cannot act for all of them: {modes}"
-        )
+    layouts = shared_action_layouts(modes)  # refuses modes that cannot share one action
     if len(set(obs_modes.values())) > 1:
         raise ValueError(
             "the tasks' demos have different observation modes, so one policy cannot read "
             f"them all (make every task's demos with the same --obs-mode): {obs_modes}"
         )
-    return out, obs_modes[cfg.tasks[0]], modes[cfg.tasks[0]][0]
+    return out, obs_modes[cfg.tasks[0]], {t: m for t, (m, _) in modes.items()}, layouts
 
 
 def train_multitask(cfg: MultiTaskConfig, progress: bool = True) -> dict[str, Any]:
@@ -192,11 +210,11 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    datasets, obs_mode, control_mode = _datasets(cfg)
+    datasets, obs_mode, control_modes, layouts = _datasets(cfg)
     every = [text for t in cfg.tasks for text in instructions_of(t)]
     tokenizer = WordTokenizer.build(every, cfg.max_words)
     windows = MultiTaskWindows(
-        datasets, cfg.arch.chunk_length, tokenizer, cfg.paraphrases, cfg.word_dropout
+        datasets, cfg.arch.chunk_length, tokenizer, cfg.paraphrases, cfg.word_dropout, layouts
     )
     arch = asdict(cfg.arch)
     if windows.image_size:  # the object head needs the demos' object positions
@@ -236,7 +254,12 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
 
     def success(model: FlowPolicy, task: str, show: bool = False) -> Any:
         return evaluate_success(
-            model, task, episodes=cfg.eval_episodes, progress=show, control_mode=control_mode
+            model,
+            task,
+            episodes=cfg.eval_episodes,
+            progress=show,
+            control_mode=control_modes[task],
+            action_layout=layouts[task],
         )
 
     def evaluate(model: FlowPolicy) -> float:
@@ -256,7 +279,9 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         "windows": windows.per_task(),
         "id_success": {t: r.rate for t, r in rates.items()},
         "eval_episodes": cfg.eval_episodes,
-        "control_mode": {t: control_mode for t in cfg.tasks},  # the demos' (one for all)
+        "control_mode": dict(control_modes),  # each task's demos'
+        # where each task's actions sit in the policy's (only when the tasks' modes differ)
+        **_layouts_meta(layouts),
         "obs_mode": obs_mode,
         "image_size": windows.image_size,
         "encoder_steps": offset,
@@ -286,6 +311,13 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         logger.info("%s ID evaluation: %s", task, rate.describe_failures())
         atomic_write_text(view / "summary.json", json.dumps(task_summary, indent=2) + "\n")
     return finish_training(cfg, meta, ckpt, fingerprint, history, loggers)
+
+
+def _layouts_meta(layouts: dict[str, ActionLayout | None]) -> dict[str, Any]:
+    """The checkpoint's ``action_layout`` entry: nothing when every task acts in the
+    policy's own actions (the metadata of one-mode policies is as it was)."""
+    wide = {t: layout.to_json() for t, layout in layouts.items() if layout is not None}
+    return {"action_layout": wide} if wide else {}
 
 
 def conditioned_demo_obs(task: str, obs: torch.Tensor, conditioning: Conditioning) -> torch.Tensor:
