@@ -22,8 +22,8 @@ Usage::
 ``--rgb`` (first) starts from the ``multitask-rgb`` preset instead (one image policy for
 PickCube and PushCube, every image and language suite) and publishes
 ``docs/results-multitask-rgb.md``; ``--six`` (first) from the ``multitask6`` preset (one
-policy for all six tasks, trained on demos in ``pd_ee_delta_pose``) and publishes
-``docs/results-multitask6.md``.
+policy for all six tasks) and publishes ``docs/results-multitask6.md`` (give ``--docs
+docs/results-multitask6-modes.md`` for the policy whose tasks act in their own control modes).
 """
 
 from __future__ import annotations

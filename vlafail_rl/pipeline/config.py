@@ -360,9 +360,9 @@ PRESET_DESCRIPTIONS = {
     "multitask": "one instruction-conditioned policy for five tasks (docs/results-multitask.md; "
     "give it with --ckpt-root from 'vlafail train-multitask' and --demo-root): the state and "
     "language suites, 3 seeds",
-    "multitask6": "the multitask preset over all six tasks (docs/results-multitask6.md): one "
-    "policy trained on every task's demos in pd_ee_delta_pose, the state and language suites, "
-    "3 seeds",
+    "multitask6": "the multitask preset over all six tasks: one policy trained on every task's "
+    "demos, each in its own control mode (docs/results-multitask6-modes.md) or all in "
+    "pd_ee_delta_pose (docs/results-multitask6.md), the state and language suites, 3 seeds",
     "multitask-rgb": "the multitask preset with images: one instruction-conditioned image "
     "policy for PickCube and PushCube (--ckpt-root from 'vlafail train-multitask' on RGB demos, "
     "--demo-root), every image and language suite, 3 seeds",
@@ -446,10 +446,12 @@ PRESETS: dict[str, PipelineConfig] = {
     # rollouts: the calibration set is their successes (20 at 50% ID success). At least 100
     # demos per task (docs/policies.md trains on 100, StackCube 200).
     "multitask": _multitask_preset(MULTITASK_TASKS, "multitask"),  # train-multitask's default
-    # One instruction-conditioned policy for all six tasks of the full benchmark
-    # (docs/results-multitask6.md). LiftPegUpright turns the peg upright, so every task's
-    # demos are made in pd_ee_delta_pose (`vlafail demos --control-mode pd_ee_delta_pose`),
-    # the one control mode all six can share; otherwise as `multitask`.
+    # One instruction-conditioned policy for all six tasks of the full benchmark. Every task's
+    # demos in its own control mode (LiftPegUpright turns the peg: pd_ee_delta_pose, the cube
+    # tasks pd_ee_delta_pos), the policy acting in an action layout shared by both
+    # (docs/results-multitask6-modes.md); or every task's demos in pd_ee_delta_pose
+    # (`vlafail demos --control-mode pd_ee_delta_pose`, docs/results-multitask6.md).
+    # Otherwise as `multitask`.
     "multitask6": _multitask_preset(
         ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere", "LiftPegUpright"),
         "multitask6",
