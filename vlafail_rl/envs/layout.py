@@ -65,6 +65,8 @@ class ActionLayout:
                 f"an action layout's index {list(index)} must lie in [0, {self.width}) (its width)"
             )
         object.__setattr__(self, "index", index)
+        # built once: select() runs at every control step
+        object.__setattr__(self, "_positions", torch.tensor(index, dtype=torch.int64))
 
     @property
     def dim(self) -> int:
@@ -77,7 +79,7 @@ class ActionLayout:
             raise ValueError(
                 f"actions have {actions.shape[-1]} entries; this layout expects {self.width}"
             )
-        return actions[..., list(self.index)]
+        return actions.index_select(-1, self._positions.to(actions.device))
 
     def embed(self, actions: torch.Tensor) -> torch.Tensor:
         """``[..., dim]`` task actions -> ``[..., width]``, zeros in the other entries."""
@@ -86,8 +88,7 @@ class ActionLayout:
                 f"actions have {actions.shape[-1]} entries; this layout's task has {self.dim}"
             )
         out = actions.new_zeros((*actions.shape[:-1], self.width))
-        out[..., list(self.index)] = actions
-        return out
+        return out.index_copy_(-1, self._positions.to(actions.device), actions)
 
     def to_json(self) -> dict[str, Any]:
         """The layout as a JSON object (how checkpoints record it)."""
