@@ -3,6 +3,8 @@ against the definition, the env against the control mode's own env (real simulat
 
 from __future__ import annotations
 
+import pickle
+
 import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
@@ -24,6 +26,10 @@ def test_select_and_embed_follow_the_index_brute_force():
     assert torch.equal(layout.select(wide), x)
     assert layout.dim == 3
     assert ActionLayout.from_json(layout.to_json()) == layout
+    # as collection ships it to its workers: pickled before and after first use
+    for sent in (ActionLayout(5, (3, 0, 4)), layout):
+        back = pickle.loads(pickle.dumps(sent))
+        assert back == layout and torch.equal(back.select(wide), x)
 
 
 @pytest.mark.parametrize(

@@ -15,6 +15,7 @@ one of them holds every entry of the others.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -65,8 +66,12 @@ class ActionLayout:
                 f"an action layout's index {list(index)} must lie in [0, {self.width}) (its width)"
             )
         object.__setattr__(self, "index", index)
-        # built once: select() runs at every control step
-        object.__setattr__(self, "_positions", torch.tensor(index, dtype=torch.int64))
+
+    @functools.cached_property
+    def _positions(self) -> torch.Tensor:
+        """``index`` as a tensor, built once (:meth:`select` runs at every control step) and
+        on first use, so that a layout unpickled from another version has it too."""
+        return torch.tensor(self.index, dtype=torch.int64)
 
     @property
     def dim(self) -> int:
