@@ -53,6 +53,16 @@ def test_windows_pad_states_and_draw_each_tasks_paraphrases():
     assert torch.equal(again["text_ids"], b["text_ids"])
 
 
+def test_windows_of_different_action_sizes_need_a_layout():
+    data = [("PickCube", _data(1, 4, 3, 4, 1)), ("PushCube", _data(1, 4, 3, 7, 2))]
+    with pytest.raises(ValueError, match=r"\{'PickCube': 4, 'PushCube': 7\}"):
+        MultiTaskWindows(data, 3, TOK)
+    from vlafail_rl.envs.layout import ActionLayout
+
+    w = MultiTaskWindows(data, 3, TOK, layouts={"PickCube": ActionLayout(7, (0, 1, 2, 6))})
+    assert w.chunks.shape[-1] == 7
+
+
 def test_task_sampling_draws_every_task_equally_often_or_by_its_windows():
     # PickCube has 40 windows, PushCube 4
     w = MultiTaskWindows(
