@@ -149,7 +149,40 @@ def test_a_tiny_multitask_run_trains_evaluates_and_writes_one_policy_per_task(tm
         assert view["fingerprint"] == summary["fingerprint"]
         doc = json.loads((tmp_path / "mt" / task / "summary.json").read_text())
         assert doc["id_success"] == summary["id_success"][task]
+    _fine_tune_on_one_task(tmp_path, cfg, policy)
     _fit_and_collect_through_the_library(tmp_path, summary)
+
+
+def _fine_tune_on_one_task(tmp_path, cfg, start):
+    """``--init-from`` the two-task policy, on PushCube's demos alone: the policy keeps its
+    vocabulary, state size and normaliser and trains on; one without language is refused."""
+    from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
+
+    tuned_cfg = replace(
+        cfg, tasks=("PushCube",), init_from=tmp_path / "mt" / "checkpoint", out=tmp_path / "ft"
+    )
+    tuned_cfg.steps = 5
+    summary = train_multitask(tuned_cfg, progress=False)
+    tuned, meta = load_policy(tmp_path / "ft" / "checkpoint")
+    assert meta["init_from"] == str(tmp_path / "mt" / "checkpoint")
+    assert meta["tasks"] == ["PushCube"] and set(summary["id_success"]) == {"PushCube"}
+    # the two-task vocabulary and PickCube's 42-entry state, not PushCube's own
+    assert tuned.tokenizer.vocabulary == TOK.vocabulary and tuned.config == start.config
+    assert torch.equal(tuned.normalizer.obs_mean, start.normalizer.obs_mean)
+    assert torch.equal(tuned.normalizer.action_std, start.normalizer.action_std)
+    moved = [
+        not torch.equal(a, b)
+        for a, b in zip(tuned.state_dict().values(), start.state_dict().values(), strict=True)
+    ]
+    assert any(moved)  # it trained from there
+    plain = FlowPolicy(
+        FlowPolicyConfig(obs_dim=42, action_dim=4, width=32, depth=1, heads=2),
+        Normalizer.fit(torch.randn(8, 42), torch.randn(8, 4)),
+    )
+    save_policy(plain, tmp_path / "plain", {"task": "PushCube"})
+    no_language = replace(tuned_cfg, init_from=tmp_path / "plain", out=tmp_path / "ft2")
+    with pytest.raises(ValueError, match=r"plain is a policy without language"):
+        train_multitask(no_language, progress=False)
 
 
 def _fit_and_collect_through_the_library(tmp_path, summary):

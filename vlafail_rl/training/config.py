@@ -113,7 +113,8 @@ class TrainConfig:
 MULTITASK_TASKS = ("PickCube", "PushCube", "PullCube", "StackCube", "PlaceSphere")
 """The benchmark's tasks whose demos share their default control mode (``pd_ee_delta_pos``).
 LiftPegUpright's default is ``pd_ee_delta_pose`` (7 action dimensions): one policy for all six
-needs every task's demos made in that mode (``vlafail demos --control-mode pd_ee_delta_pose``)."""
+acts in that mode's action space, the cube tasks' actions inside it
+(:func:`~vlafail_rl.envs.layout.shared_action_layouts`)."""
 
 
 @dataclass
@@ -123,7 +124,8 @@ class MultiTaskConfig(TrainConfig):
     --ckpt-root. (--task and --data are set from the run: "multitask" and --demo-root.)"""
 
     tasks: tuple[str, ...] = MULTITASK_TASKS
-    """The tasks, each with demos under <demo-root>/<task> (one control mode)."""
+    """The tasks, each with demos under <demo-root>/<task> (one observation mode; end-effector
+    control modes may differ)."""
     demo_root: Path = Path("data/demos")
     """The folder of the tasks' demo datasets."""
     max_words: int = 16

@@ -39,7 +39,13 @@ from vlafail_rl._numerics import flush_denormals
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.envs.instructions import instructions_of
 from vlafail_rl.envs.layout import ActionLayout, shared_action_layouts
-from vlafail_rl.policies import FlowPolicy, FlowPolicyConfig, Normalizer, save_policy
+from vlafail_rl.policies import (
+    FlowPolicy,
+    FlowPolicyConfig,
+    Normalizer,
+    load_policy,
+    save_policy,
+)
 from vlafail_rl.policies.text import INSTRUCTION_BYTES, PAD, UNK, Conditioning, WordTokenizer
 from vlafail_rl.training.config import MULTITASK_TASKS, MultiTaskConfig
 from vlafail_rl.training.data import ChunkWindows, encode_images, image_samples
@@ -69,6 +75,8 @@ class MultiTaskWindows:
         layouts: per task, where its actions sit in the policy's
             (:class:`~vlafail_rl.envs.layout.ActionLayout`; None or missing: they are the
             policy's own).
+        state_dim: the policy's state size, at least every task's (None: the largest
+            task's); states are zero-padded to it.
     """
 
     def __init__(
@@ -79,10 +87,17 @@ class MultiTaskWindows:
         paraphrases: bool = True,
         word_dropout: float = 0.0,
         layouts: dict[str, ActionLayout | None] | None = None,
+        state_dim: int | None = None,
     ) -> None:
         windows = [ChunkWindows(data, chunk_length) for _, data in datasets]
         layouts = layouts or {}
-        self.state_dim = max(w.obs.shape[-1] for w in windows)
+        largest = max(w.obs.shape[-1] for w in windows)
+        if state_dim is not None and state_dim < largest:
+            sizes = {t: w.obs.shape[-1] for (t, _), w in zip(datasets, windows, strict=True)}
+            raise ValueError(
+                f"the policy's states have {state_dim} entries, fewer than the tasks' {sizes}"
+            )
+        self.state_dim = largest if state_dim is None else state_dim
         self.obs = torch.cat(
             [torch.nn.functional.pad(w.obs, (0, self.state_dim - w.obs.shape[-1])) for w in windows]
         )
@@ -212,24 +227,37 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)
     datasets, obs_mode, control_modes, layouts = _datasets(cfg)
     every = [text for t in cfg.tasks for text in instructions_of(t)]
-    tokenizer = WordTokenizer.build(every, cfg.max_words)
+    start_from = _start_from(cfg, every)
+    tokenizer = (
+        WordTokenizer.build(every, cfg.max_words) if start_from is None else start_from.tokenizer
+    )
+    chunk_length = cfg.arch.chunk_length if start_from is None else start_from.config.chunk_length
     windows = MultiTaskWindows(
-        datasets, cfg.arch.chunk_length, tokenizer, cfg.paraphrases, cfg.word_dropout, layouts
+        datasets,
+        chunk_length,
+        tokenizer,
+        cfg.paraphrases,
+        cfg.word_dropout,
+        layouts,
+        None if start_from is None else start_from.config.state_dim,
     )
-    arch = asdict(cfg.arch)
-    if windows.image_size:  # the object head needs the demos' object positions
-        arch["object_head"] = bool(arch["object_head"] and windows.object_pos is not None)
-    else:  # image settings mean nothing to a state policy (and its checkpoint keeps none)
-        del arch["image_pool"], arch["object_head"]
-    config = FlowPolicyConfig(
-        obs_dim=windows.state_dim + INSTRUCTION_BYTES,
-        action_dim=windows.chunks.shape[-1],
-        image_size=windows.image_size,
-        vocabulary=tokenizer.vocabulary,
-        max_words=cfg.max_words,
-        **arch,
-    )
-    policy = FlowPolicy(config, Normalizer.fit(windows.obs, windows.chunks))
+    if start_from is not None:
+        policy = _check_fits(start_from, windows, cfg.init_from)
+    else:
+        arch = asdict(cfg.arch)
+        if windows.image_size:  # the object head needs the demos' object positions
+            arch["object_head"] = bool(arch["object_head"] and windows.object_pos is not None)
+        else:  # image settings mean nothing to a state policy (and its checkpoint keeps none)
+            del arch["image_pool"], arch["object_head"]
+        config = FlowPolicyConfig(
+            obs_dim=windows.state_dim + INSTRUCTION_BYTES,
+            action_dim=windows.chunks.shape[-1],
+            image_size=windows.image_size,
+            vocabulary=tokenizer.vocabulary,
+            max_words=cfg.max_words,
+            **arch,
+        )
+        policy = FlowPolicy(config, Normalizer.fit(windows.obs, windows.chunks))
     logger.info(
         "multi-task training on %s (%s): %d windows %s, vocabulary of %d words",
         ", ".join(cfg.tasks),
@@ -244,7 +272,9 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     start = time.perf_counter()
     # as for one task: the encoder first learns where each task's object is, then is frozen
     encoder: dict[str, float] = {}
-    encoder_stage = bool(cfg.encoder_steps and policy.object_head is not None)
+    # a fine-tuned policy's encoder was trained with it (as in the single-task trainer)
+    fresh = start_from is None
+    encoder_stage = bool(cfg.encoder_steps and fresh and policy.object_head is not None)
     if encoder_stage:
         encoder = _train_encoder(policy, windows, cfg, gen, loggers, progress)
     offset = cfg.encoder_steps if encoder_stage else 0
@@ -289,6 +319,7 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         "paraphrases": cfg.paraphrases,
         "word_dropout": cfg.word_dropout,
         "task_sampling": cfg.task_sampling,
+        "init_from": None if cfg.init_from is None else str(cfg.init_from),
     }
     ckpt = cfg.out / "checkpoint"
     fingerprint = save_policy(ema, ckpt, meta)
@@ -311,6 +342,51 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
         logger.info("%s ID evaluation: %s", task, rate.describe_failures())
         atomic_write_text(view / "summary.json", json.dumps(task_summary, indent=2) + "\n")
     return finish_training(cfg, meta, ckpt, fingerprint, history, loggers)
+
+
+def _start_from(cfg: MultiTaskConfig, instructions: list[str]) -> FlowPolicy | None:
+    """The ``--init-from`` policy (None without one), refused unless it reads instructions;
+    the training instructions' words it does not know are named (they train as UNK)."""
+    if cfg.init_from is None:
+        return None
+    policy, _ = load_policy(cfg.init_from)
+    if policy.tokenizer is None:
+        raise ValueError(
+            f"--init-from {cfg.init_from} is a policy without language (its vocabulary is "
+            "empty); multi-task training fine-tunes an instruction-conditioned policy"
+        )
+    for text in instructions:
+        policy.tokenizer.encode(text)  # refuses an instruction longer than its max_words
+    unknown = sorted({w for text in instructions for w in policy.tokenizer.unknown_words(text)})
+    if unknown:
+        logger.warning(
+            "%d words of the training instructions are outside the vocabulary of %s and "
+            "train as the unknown token: %s",
+            len(unknown),
+            cfg.init_from,
+            ", ".join(unknown),
+        )
+    if policy.config.max_words != cfg.max_words:
+        logger.info(
+            "--init-from %s keeps its text encoder's %d token slots (--max-words %d ignored)",
+            cfg.init_from,
+            policy.config.max_words,
+            cfg.max_words,
+        )
+    return policy
+
+
+def _check_fits(policy: FlowPolicy, windows: MultiTaskWindows, path: Path | None) -> FlowPolicy:
+    """``policy`` (in training mode) if it reads and writes what ``windows`` hold."""
+    c = policy.config
+    sizes = (c.action_dim, c.image_size)
+    data = (int(windows.chunks.shape[-1]), windows.image_size)
+    if sizes != data:
+        raise ValueError(
+            f"--init-from {path} has action/image sizes {sizes}, the tasks' demos {data} "
+            "(0: no images): fine-tune it on demos of its action space and observation mode"
+        )
+    return policy.train()
 
 
 def _layouts_meta(layouts: dict[str, ActionLayout | None]) -> dict[str, Any]:
