@@ -83,6 +83,20 @@ def test_modes_that_cannot_share_an_action_are_refused_naming_them():
         shared_action_layouts({"A": ("pd_ee_delta_pose", 7), "B": ("pd_ee_delta_pos", 5)})
 
 
+def test_modes_whose_entries_neither_holds_are_refused(monkeypatch):
+    # no two of the table's modes are like this today; a table entry added for one (here a
+    # made-up mode with a roll entry) must be refused, not laid out with a wrong index
+    import vlafail_rl.envs.layout as layout
+
+    table = {**layout.MODE_ENTRIES, "pd_ee_delta_pos_roll": ("x", "y", "z", "roll", "gripper")}
+    monkeypatch.setattr(layout, "MODE_ENTRIES", table)
+    modes = {"A": ("pd_ee_delta_pose", 7), "B": ("pd_ee_delta_pos_roll", 5)}
+    with pytest.raises(
+        ValueError, match=r"B's control mode 'pd_ee_delta_pos_roll' has entries \['roll'\]"
+    ):
+        layout.shared_action_layouts(modes)
+
+
 @pytest.mark.slow
 def test_an_env_with_a_layout_acts_exactly_as_the_modes_own_env():
     """PickCube in pd_ee_delta_pos, fed 7-entry actions through the layout, runs the same
