@@ -397,3 +397,10 @@ def test_tasks_of_two_control_modes_share_one_policy_and_each_acts_in_its_own(tm
     (episode,) = load_rollouts(out)
     assert episode.steps["chunk"].shape[-1] == 7  # the policy's actions are stored
     assert bool(torch.isfinite(episode.steps["acc"]).all())
+    # fine-tuned on PickCube alone (one mode): it keeps acting in the policy's 7 entries
+    start = tmp_path / "mt" / "checkpoint"
+    tuned = replace(cfg, tasks=("PickCube",), init_from=start, out=tmp_path / "ft")
+    train_multitask(tuned, progress=False)
+    _, tuned_meta = load_policy(tmp_path / "ft" / "checkpoint")
+    assert trained_action_layout(tuned_meta, "PickCube") == layout
+    assert trained_control_mode(tuned_meta, "PickCube") == "pd_ee_delta_pos"

@@ -38,7 +38,7 @@ from vlafail_rl._io import OutputLock, atomic_write_text
 from vlafail_rl._numerics import flush_denormals
 from vlafail_rl.data.demos import load_dataset
 from vlafail_rl.envs.instructions import instructions_of
-from vlafail_rl.envs.layout import ActionLayout, shared_action_layouts
+from vlafail_rl.envs.layout import MODE_ENTRIES, ActionLayout, shared_action_layouts
 from vlafail_rl.policies import (
     FlowPolicy,
     FlowPolicyConfig,
@@ -193,10 +193,11 @@ class MultiTaskWindows:
 
 
 def _datasets(
-    cfg: MultiTaskConfig,
+    cfg: MultiTaskConfig, start_from: tuple[str, int] | None = None
 ) -> tuple[list[tuple[str, Any]], str, dict[str, str], dict[str, ActionLayout | None]]:
     """The tasks' demo datasets, their one observation mode, each task's control mode and
-    where its actions sit in the policy's."""
+    where its actions sit in the policy's (with ``start_from``, the ``(control mode, action
+    size)`` of the policy fine-tuned: its action space is the one shared)."""
     out, modes, obs_modes = [], {}, {}
     for task in cfg.tasks:
         data, doc = load_dataset(Path(cfg.demo_root) / task)
@@ -205,7 +206,12 @@ def _datasets(
         modes[task] = (doc["control_mode"], doc["action_dim"])
         obs_modes[task] = doc.get("obs_mode", "state")
         out.append((task, data))
-    layouts = shared_action_layouts(modes)  # refuses modes that cannot share one action
+    # refuses modes that cannot share one action
+    if start_from is None:
+        layouts = shared_action_layouts(modes)
+    else:
+        layouts = shared_action_layouts({**modes, "the --init-from policy": start_from})
+        del layouts["the --init-from policy"]
     if len(set(obs_modes.values())) > 1:
         raise ValueError(
             "the tasks' demos have different observation modes, so one policy cannot read "
@@ -225,9 +231,9 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    datasets, obs_mode, control_modes, layouts = _datasets(cfg)
     every = [text for t in cfg.tasks for text in instructions_of(t)]
-    start_from = _start_from(cfg, every)
+    start_from, start_mode = _start_from(cfg, every)
+    datasets, obs_mode, control_modes, layouts = _datasets(cfg, start_mode)
     tokenizer = (
         WordTokenizer.build(every, cfg.max_words) if start_from is None else start_from.tokenizer
     )
@@ -344,12 +350,16 @@ def _train_multitask(cfg: MultiTaskConfig, progress: bool) -> dict[str, Any]:
     return finish_training(cfg, meta, ckpt, fingerprint, history, loggers)
 
 
-def _start_from(cfg: MultiTaskConfig, instructions: list[str]) -> FlowPolicy | None:
-    """The ``--init-from`` policy (None without one), refused unless it reads instructions;
-    the training instructions' words it does not know are named (they train as UNK)."""
+def _start_from(
+    cfg: MultiTaskConfig, instructions: list[str]
+) -> tuple[FlowPolicy | None, tuple[str, int] | None]:
+    """The ``--init-from`` policy (None without one), refused unless it reads instructions,
+    and the ``(control mode, action size)`` of its actions (None where its metadata names no
+    mode); the training instructions' words it does not know are named (they train as UNK).
+    """
     if cfg.init_from is None:
-        return None
-    policy, _ = load_policy(cfg.init_from)
+        return None, None
+    policy, meta = load_policy(cfg.init_from)
     if policy.tokenizer is None:
         raise ValueError(
             f"--init-from {cfg.init_from} is a policy without language (its vocabulary is "
@@ -373,7 +383,20 @@ def _start_from(cfg: MultiTaskConfig, instructions: list[str]) -> FlowPolicy | N
             policy.config.max_words,
             cfg.max_words,
         )
-    return policy
+    return policy, _action_space(meta, policy.config.action_dim)
+
+
+def _action_space(meta: dict[str, Any], width: int) -> tuple[str, int] | None:
+    """The control mode whose actions a checkpoint's policy writes, with their size: its
+    one mode, or among its tasks' modes the one of ``width`` entries."""
+    mode = meta.get("control_mode")
+    if isinstance(mode, str):
+        return mode, width
+    if isinstance(mode, dict):
+        own = sorted({m for m in mode.values() if len(MODE_ENTRIES.get(m, ())) == width})
+        if own:
+            return str(own[0]), width
+    return None
 
 
 def _check_fits(policy: FlowPolicy, windows: MultiTaskWindows, path: Path | None) -> FlowPolicy:
