@@ -365,8 +365,6 @@ def _start_from(
             f"--init-from {cfg.init_from} is a policy without language (its vocabulary is "
             "empty); multi-task training fine-tunes an instruction-conditioned policy"
         )
-    for text in instructions:
-        policy.tokenizer.encode(text)  # refuses an instruction longer than its max_words
     unknown = sorted({w for text in instructions for w in policy.tokenizer.unknown_words(text)})
     if unknown:
         logger.warning(
