@@ -36,3 +36,20 @@ def test_a_piped_cli_run_logs_lines_without_carriage_returns(tmp_path):
     assert b"AUCPR" in quiet.stdout  # the result itself is still printed
     bars = subprocess.run([*args, "--progress"], capture_output=True, check=True)
     assert b"\r" in bars.stderr  # --progress forces the bar even into a pipe
+
+
+@pytest.mark.parametrize("mode", ["log", "bar"])
+def test_a_resumed_run_counts_what_is_already_done(mode, caplog):
+    # `initial` was accepted and dropped once: a resumed demo run logged "33/400" with 233 stored
+    set_progress_mode(mode)
+    try:
+        with caplog.at_level("INFO", logger="vlafail_rl.progress"):
+            bar = progress(total=10, initial=6, desc="demos X", unit="demo")
+            for _ in range(4):
+                bar.update(1)
+            assert bar.n == 10
+            bar.close()
+    finally:
+        set_progress_mode("auto")
+    if mode == "log":
+        assert "demos X: 10/10 demo" in caplog.text

@@ -49,7 +49,12 @@ class _LogProgress:
     """The log-line stand-in for a tqdm bar (the methods the package uses)."""
 
     def __init__(
-        self, iterable: Iterable[Any] | None, total: int | None, desc: str, unit: str
+        self,
+        iterable: Iterable[Any] | None,
+        total: int | None,
+        desc: str,
+        unit: str,
+        initial: int = 0,
     ) -> None:
         self.iterable = iterable
         if total is None and iterable is not None and hasattr(iterable, "__len__"):
@@ -57,11 +62,11 @@ class _LogProgress:
         self.total = total
         self.desc = desc
         self.unit = unit
-        self.n = 0
+        self.n = self.initial = initial
         self.postfix = ""
         self._start = time.monotonic()
         self._last_time = self._start
-        self._last_n = 0
+        self._last_n = initial
         self._closed = False
 
     def __iter__(self) -> Iterator[Any]:
@@ -81,7 +86,7 @@ class _LogProgress:
 
     def _line(self) -> str:
         elapsed = time.monotonic() - self._start
-        rate = self.n / elapsed if elapsed > 0 else 0.0
+        rate = (self.n - self.initial) / elapsed if elapsed > 0 else 0.0  # this run's
         of = f"/{self.total}" if self.total else ""
         extra = f", {self.postfix}" if self.postfix else ""
         speed = f"{rate:.3g} {self.unit}/s{extra}"
@@ -141,5 +146,13 @@ def progress(
 
     mode = progress_mode() if enabled else "off"
     if mode == "log":
-        return _LogProgress(iterable, total, desc, unit)
-    return tqdm(iterable, total=total, desc=desc, unit=unit, leave=leave, disable=mode == "off")
+        return _LogProgress(iterable, total, desc, unit, initial)
+    return tqdm(
+        iterable,
+        total=total,
+        desc=desc,
+        unit=unit,
+        leave=leave,
+        disable=mode == "off",
+        initial=initial,
+    )

@@ -713,8 +713,13 @@ def _collect(jobs: list[_Job], policy: Any, progress: bool) -> None:
     quiet = {"auto_register_policy_transforms": False}  # the env has every transform it needs
     task = jobs[0].meta["task"]
     suites = "+".join(job.cfg.suite for job in jobs)
+    requested = sum(job.cfg.episodes for job in jobs)
     bar = progress_bar(
-        total=len(wanted), desc=f"collect {task}/{suites}", unit="ep", enabled=progress
+        total=requested,
+        initial=requested - len(wanted),  # a resumed collection counts the stored ones
+        desc=f"collect {task}/{suites}",
+        unit="ep",
+        enabled=progress,
     )
     splitter = _EpisodeSplitter(w, queries)
     collector = None
