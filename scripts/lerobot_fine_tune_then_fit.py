@@ -66,6 +66,8 @@ class Args:
     width: int = 128
     """The tiny SmolVLM's width (the action expert's is 3/4 of it: the LLMD feature width)."""
     layers: int = 2
+    patch_size: int = 16
+    """The vision tower's patch side: (image_size / patch_size)^2 / 4 image tokens."""
     chunk_length: int = 16
     executed: int = 8
     seed: int = 0
@@ -102,6 +104,7 @@ def prepare(args: Args, demo_root: Path) -> dict[str, Path]:
     cmd += ["--batch-size", str(args.batch_size), "--width", str(args.width)]
     cmd += ["--layers", str(args.layers), "--chunk-length", str(args.chunk_length)]
     cmd += ["--executed", str(args.executed), "--image-size", str(args.image_size)]
+    cmd += ["--patch-size", str(args.patch_size)]
     cmd += ["--seed", str(args.seed)] + ([] if args.lr is None else ["--lr", str(args.lr)])
     proc = subprocess.run(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
     if proc.returncode != 0:

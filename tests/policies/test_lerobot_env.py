@@ -75,10 +75,30 @@ def test_fine_tune_the_lerobot_way_then_score_it_live(lerobot_python, tmp_path, 
     servers: dict = {}
     try:
         _scored_through_the_servers(script.run(args, servers), out, lerobot_python, tmp_path)
+        _stages_are_reused_or_refused(out, lerobot_python)
     finally:
         for proc in servers.values():
             proc.kill()
             proc.wait()
+
+
+def _stages_are_reused_or_refused(out, lerobot_python):
+    """The LeRobot stages rerun with the same settings are reused; with another width the
+    trained one is refused by name, not reused as if it had that width."""
+    cmd = [
+        *(str(lerobot_python), "-m", "vlafail_rl.training.lerobot"),
+        *("--demo-root", str(out / "demos"), "--tasks", "PickCube", "PushCube"),
+        *("--out", str(out / "lerobot"), "--steps", "4", "--batch-size", "2", "--width"),
+    ]
+    record = out / "lerobot" / "train" / "vlafail_train.json"
+    trained_at = record.stat().st_mtime_ns
+    same = subprocess.run([*cmd, "128"], cwd=ROOT, capture_output=True, text=True)
+    assert same.returncode == 0, same.stderr[-3000:]
+    assert record.stat().st_mtime_ns == trained_at  # not trained again
+    other = subprocess.run([*cmd, "64"], cwd=ROOT, capture_output=True, text=True)
+    assert other.returncode != 0
+    assert "init was made with other settings (width=128 there, 64 now)" in other.stderr
+    assert record.stat().st_mtime_ns == trained_at  # and nothing was overwritten
 
 
 def _scored_through_the_servers(result, out, lerobot_python, tmp_path):

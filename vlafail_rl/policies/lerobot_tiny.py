@@ -53,6 +53,7 @@ def build_tiny_smolvla(
     executed: int = 8,
     width: int = 64,
     layers: int = 2,
+    patch_size: int = 16,
     stats: Mapping[str, Mapping[str, torch.Tensor]] | None = None,
     camera: str = "observation.images.base",
     noise_seed: int = 0,
@@ -64,7 +65,10 @@ def build_tiny_smolvla(
         state_dim, action_dim: the env's observation and action sizes.
         instructions: every instruction the policy will see (the vocabulary).
         instruction: the sidecar's instruction (default: the first).
-        image_size: the camera side the policy takes (square, a multiple of 32).
+        image_size: the camera side the policy takes (square, a multiple of 2 x
+            ``patch_size``: SmolVLM's pixel shuffle merges 2 x 2 patches into one token).
+        patch_size: the vision tower's patch side; the policy sees
+            ``(image_size / patch_size) ** 2 / 4`` image tokens.
         stats: normalisation statistics (``{"observation.state": {"mean", "std"}, "action":
             {...}}``); default zero mean, unit std.
         seed: the weights' seed.
@@ -82,8 +86,11 @@ def build_tiny_smolvla(
     )
     from transformers.models.smolvlm.video_processing_smolvlm import SmolVLMVideoProcessor
 
-    if image_size % 32:
-        raise ValueError(f"image_size must be a multiple of 32, got {image_size}")
+    if patch_size < 1 or image_size % (2 * patch_size):
+        raise ValueError(
+            f"image_size must be a multiple of 2 x patch_size (SmolVLM merges 2 x 2 patches), "
+            f"got image_size={image_size}, patch_size={patch_size}"
+        )
     if not instructions:
         raise ValueError("a tiny SmolVLA needs at least one instruction for its vocabulary")
     folder = Path(folder)
@@ -123,13 +130,13 @@ def build_tiny_smolvla(
             "num_hidden_layers": 1,
             "num_attention_heads": 2,
             "image_size": image_size,
-            "patch_size": 16,
+            "patch_size": patch_size,
         },
         scale_factor=2,
         image_token_id=vocab["<image>"],
         vocab_size=len(vocab),
     ).save_pretrained(vlm)
-    seq = (image_size // 16) ** 2 // 4
+    seq = (image_size // patch_size) ** 2 // 4
     SmolVLMProcessor(
         image_processor=SmolVLMImageProcessor(),
         tokenizer=tokenizer,

@@ -135,13 +135,19 @@ def prepare_policies(
     chunk_length: int = 16,
     executed: int = 8,
     image_size: int = 64,
+    patch_size: int = 16,
     seed: int = 0,
 ) -> dict[str, Path]:
     """One tiny SmolVLA fine-tuned on every task's demos with lerobot; returns, per task, a
     checkpoint folder of it whose sidecar holds that task's ID instruction.
 
-    Stages are kept in ``out`` (``dataset/``, ``init/``, ``train/``) and reused when present;
-    the per-task folders (``policies/<task>/lerobot``) hard-link the trained files.
+    Stages are kept in ``out`` (``dataset/``, ``init/``, ``train/``) and reused when present
+    and made with the same settings (each records its own in ``vlafail_stage.json``); a stage
+    made with other settings is refused, naming them, rather than reused or overwritten. The
+    per-task folders (``policies/<task>/lerobot``) hard-link the trained files.
+
+    Raises:
+        ValueError: when a stage in ``out`` was made with other settings.
     """
     from vlafail_rl.data.demos import load_dataset
     from vlafail_rl.data.lerobot_dataset import demos_to_lerobot
@@ -150,12 +156,19 @@ def prepare_policies(
 
     out, demo_root = Path(out), Path(demo_root)
     paraphrases = {t: list(instructions_of(t)) for t in tasks}
+    data_settings = {"demo_root": str(demo_root.resolve()), "tasks": list(tasks)}
     dataset = out / "dataset"
-    if not (dataset / "meta" / "info.json").is_file():
+    if not _reuse(dataset, dataset / "meta" / "info.json", data_settings):
         shutil.rmtree(dataset, ignore_errors=True)
         demos_to_lerobot({t: demo_root / t for t in tasks}, paraphrases, dataset)
+        _record(dataset, data_settings)
+    policy_settings = {
+        **data_settings,
+        **dict(width=width, layers=layers, chunk_length=chunk_length, executed=executed),
+        **dict(image_size=image_size, patch_size=patch_size, seed=seed),
+    }
     init = out / "init"
-    if not (init / "model.safetensors").is_file():
+    if not _reuse(init, init / "model.safetensors", policy_settings):
         obs_dim = max(load_dataset(demo_root / t)[1]["obs_dim"] for t in tasks)
         action_dim = load_dataset(demo_root / tasks[0])[1]["action_dim"]
         build_tiny_smolvla(
@@ -168,10 +181,13 @@ def prepare_policies(
             executed=executed,
             width=width,
             layers=layers,
+            patch_size=patch_size,
             seed=seed,
         )
+        _record(init, policy_settings)
+    train_settings = {**policy_settings, "steps": steps, "batch_size": batch_size, "lr": lr}
     trained = out / "train" / "checkpoints" / "last" / "pretrained_model"
-    if not (trained / "model.safetensors").is_file():
+    if not _reuse(out / "train", trained / "model.safetensors", train_settings):
         shutil.rmtree(out / "train", ignore_errors=True)
         # A tiny SmolVLA starts from random weights, so it trains all of them (LeRobot's
         # default fine-tunes the action expert on a frozen, pretrained backbone).
@@ -186,6 +202,7 @@ def prepare_policies(
             seed=seed,
             extra=unfreeze,
         )
+        _record(out / "train", train_settings)
     finish_checkpoint(trained, init, paraphrases[tasks[0]][0], executed)
     folders = {}
     for task in tasks:
@@ -196,6 +213,36 @@ def prepare_policies(
         write_sidecar_for(folder, paraphrases[task][0], executed)
         folders[task] = folder
     return folders
+
+
+STAGE_RECORD = "vlafail_stage.json"
+"""Written in each stage folder of :func:`prepare_policies`: the settings it was made with."""
+
+
+def _reuse(stage: Path, done: Path, settings: dict) -> bool:
+    """Whether ``stage`` is finished (``done`` exists) with ``settings``. A stage finished
+    before the record existed is reused as it is; one with other settings is refused."""
+    if not done.is_file():
+        return False
+    record = stage / STAGE_RECORD
+    if record.is_file():
+        had = json.loads(record.read_text())
+        differ = {k: (had.get(k), v) for k, v in settings.items() if had.get(k) != v}
+        if differ:
+            said = ", ".join(f"{k}={old!r} there, {new!r} now" for k, (old, new) in differ.items())
+            raise ValueError(
+                f"{stage} was made with other settings ({said}): pass another --out, or "
+                f"delete {stage} to redo it"
+            )
+    else:
+        logger.warning("reusing %s (made before stages recorded their settings)", stage)
+    return True
+
+
+def _record(stage: Path, settings: dict) -> None:
+    from vlafail_rl._io import atomic_write_text
+
+    atomic_write_text(stage / STAGE_RECORD, json.dumps(settings, indent=2) + "\n")
 
 
 def write_sidecar_for(folder: Path, instruction: str, executed: int) -> None:
@@ -230,6 +277,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--chunk-length", type=int, default=16)
     p.add_argument("--executed", type=int, default=8)
     p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--patch-size", type=int, default=16)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -245,6 +293,7 @@ def main(argv: list[str] | None = None) -> None:
         chunk_length=a.chunk_length,
         executed=a.executed,
         image_size=a.image_size,
+        patch_size=a.patch_size,
         seed=a.seed,
     )
     print(json.dumps({t: str(f) for t, f in folders.items()}))
