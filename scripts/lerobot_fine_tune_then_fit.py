@@ -16,6 +16,8 @@ Usage::
         --demos 100 --steps 10000
     .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --demo-root runs/demos-rgb \
         --no-pipeline   # train and measure ID success only
+    .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --tasks PushCube \
+        --collect.calibration-rollouts 100 --docs docs/results-lerobot-pushcube.md
 
 Everything lands in ``--out``: ``demos/<task>`` (unless ``--demo-root``), ``lerobot/``
 (the LeRobotDataset, the initial and trained checkpoints, per-task folders), ``policies/<task>``
@@ -26,13 +28,16 @@ from __future__ import annotations
 
 import json
 import logging
+import shlex
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import tyro
+from run_benchmark import publish
 
 from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
@@ -90,6 +95,12 @@ class Args:
     lerobot_python: Path = ROOT / ".venv-lerobot" / "bin" / "python"
     server_threads: int = 1
     """torch threads of each policy server (the collection's workers share the cores)."""
+    docs: Path | None = None
+    """Publish the pipeline's report there (its figures beside it), as run_benchmark.py does."""
+    preamble: Path | None = None
+    """Markdown put above the published report (how the policy was made, the machine)."""
+    command: str = ""
+    """The command the published page gives to regenerate it (default: this run's)."""
 
 
 def prepare(args: Args, demo_root: Path) -> dict[str, Path]:
@@ -192,6 +203,13 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
     )
     result = run_pipeline(cfg)
     print(f"Report: {result['report']['markdown']}\n        {result['report']['html']}")
+    if args.docs is not None:
+        preamble = args.preamble.read_text() if args.preamble is not None else ""
+        this = shlex.join(["scripts/lerobot_fine_tune_then_fit.py", *sys.argv[1:]])
+        command = args.command or this
+        report = Path(result["report"]["markdown"])
+        docs = publish(report, args.docs, command, preamble, by="scripts/" + Path(__file__).name)
+        print(f"Published: {docs}")
     return {"summaries": summaries, "report": result["report"]}
 
 
