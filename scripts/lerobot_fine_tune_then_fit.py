@@ -37,7 +37,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import tyro
-from run_benchmark import publish
 
 from vlafail_rl.data.demos import DemoConfig, generate_demos, load_dataset
 from vlafail_rl.pipeline import PipelineConfig, run_pipeline
@@ -48,6 +47,7 @@ from vlafail_rl.pipeline.config import (
     DemoSettings,
 )
 from vlafail_rl.policies import load_chunked_policy
+from vlafail_rl.report.publish import publish
 from vlafail_rl.training.evaluate import evaluate_success
 
 logger = logging.getLogger("lerobot_fine_tune_then_fit")
