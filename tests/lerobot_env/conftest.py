@@ -11,21 +11,11 @@ pytest.importorskip(
     "lerobot", reason="runs in .venv-lerobot (see tests/policies/test_lerobot_env.py)"
 )
 
-from lerobot_helpers import ACTION, INSTRUCTIONS, SIDE, STATE
-
-from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla
+from lerobot_helpers import tiny_smolvla
 
 
 @pytest.fixture(scope="session")
 def smolvla_dir(tmp_path_factory):
     """A tiny SmolVLA checkpoint folder, built offline by the package's own builder."""
     folder = tmp_path_factory.mktemp("smolvla") / "checkpoint"
-    return build_tiny_smolvla(
-        folder,
-        state_dim=STATE,
-        action_dim=ACTION,
-        instructions=INSTRUCTIONS,
-        image_size=SIDE,
-        chunk_size=8,
-        executed=4,
-    )
+    return tiny_smolvla(folder)

@@ -10,6 +10,17 @@ STATE, ACTION, SIDE = 9, 4, 64
 INSTRUCTIONS = ["pick up the red cube", "push the cube to the goal"]
 
 
+def tiny_smolvla(folder, **overrides):
+    """A tiny SmolVLA checkpoint folder of this folder's sizes, built offline by the package's
+    own builder (``overrides``: its other settings, e.g. ``patch_size``)."""
+    from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla
+
+    settings = dict(image_size=SIDE, chunk_size=8, executed=4) | overrides
+    return build_tiny_smolvla(
+        folder, state_dim=STATE, action_dim=ACTION, instructions=INSTRUCTIONS, **settings
+    )
+
+
 def tiny_pi(kind: str, monkeypatch, **config):
     """A tiny, randomly initialised pi0 or pi05 built in this process from lerobot's classes.
 

@@ -182,36 +182,16 @@ def test_camera_images_and_smaller_states_are_brought_to_the_policy(smolvla_dir)
 
 
 def test_finer_patches_give_the_policy_more_image_tokens(tmp_path):
-    from lerobot_helpers import ACTION, SIDE, STATE
-
-    from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla
+    from lerobot_helpers import ACTION, SIDE, tiny_smolvla
 
     tokens = {}
     for patch in (16, 8):
-        folder = build_tiny_smolvla(
-            tmp_path / str(patch),
-            state_dim=STATE,
-            action_dim=ACTION,
-            instructions=INSTRUCTIONS,
-            image_size=SIDE,
-            chunk_size=8,
-            executed=4,
-            patch_size=patch,
-        )
-        policy, _ = load_chunked_policy(folder)
+        policy, _ = load_chunked_policy(tiny_smolvla(tmp_path / str(patch), patch_size=patch))
         vlm = policy.module.model.vlm_with_expert
-        image = torch.zeros(1, 3, SIDE, SIDE)
-        tokens[patch] = vlm.embed_image(image).shape[1]
+        tokens[patch] = vlm.embed_image(torch.zeros(1, 3, SIDE, SIDE)).shape[1]
         chunk = policy.predict_action_chunk(batch(2), policy.prior_noise.expand(2, 8, 32))
         assert chunk.shape == (2, 8, ACTION) and torch.isfinite(chunk).all()
     # (64 / patch)^2 patches, 2 x 2 of them merged into one token by SmolVLM's pixel shuffle
     assert tokens == {16: 4, 8: 16}
     with pytest.raises(ValueError, match="image_size=64, patch_size=12"):
-        build_tiny_smolvla(
-            tmp_path / "bad",
-            state_dim=STATE,
-            action_dim=ACTION,
-            instructions=INSTRUCTIONS,
-            image_size=SIDE,
-            patch_size=12,
-        )
+        tiny_smolvla(tmp_path / "bad", patch_size=12)
