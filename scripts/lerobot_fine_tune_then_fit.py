@@ -18,6 +18,8 @@ Usage::
         --no-pipeline   # train and measure ID success only
     .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --tasks PushCube \
         --collect.calibration-rollouts 100 --docs docs/results-lerobot-pushcube.md
+    .venv/bin/python scripts/lerobot_fine_tune_then_fit.py --obs-mode rgb+state \
+        --out runs/lerobot-privileged   # the image plus the objects' poses in the state
 
 Everything lands in ``--out``: ``demos/<task>`` (unless ``--demo-root``), ``lerobot/``
 (the LeRobotDataset, the initial and trained checkpoints, per-task folders), ``policies/<task>``
@@ -62,6 +64,9 @@ class Args:
     """Existing RGB demo datasets <demo_root>/<task> (vlafail demos --obs-mode rgb)."""
     demos: int = 100
     demo_workers: int = 2
+    obs_mode: Literal["rgb", "rgb+state"] = "rgb"
+    """What the policy observes besides the image: the robot's own state (rgb), or the full
+    state vector with the objects' poses (rgb+state, privileged)."""
     image_size: int = 64
     steps: int = 10000
     """lerobot-train steps."""
@@ -161,7 +166,7 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
                     num=args.demos,
                     out_dir=demo_root / task,
                     workers=args.demo_workers,
-                    obs_mode="rgb",
+                    obs_mode=args.obs_mode,
                     image_size=args.image_size,
                 )
             )
@@ -189,7 +194,7 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
     cfg = PipelineConfig(
         tasks=tuple(args.tasks),
         run_dir=args.out / "pipeline",
-        obs_mode="rgb",
+        obs_mode=args.obs_mode,
         image_size=args.image_size,
         demo_root=demo_root,
         ckpt_root=args.out / "policies",

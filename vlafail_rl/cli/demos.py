@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 
 from vlafail_rl.data.config import DemoConfig
+from vlafail_rl.envs.obs_modes import ObsMode
 
 
 @dataclass
@@ -27,10 +27,11 @@ class Demos:
     """First seed tried."""
     max_seeds: int | None = None
     """Stop after trying this many seeds (default: 20 x num)."""
-    obs_mode: Literal["state", "rgb"] = "state"
-    """state, or rgb: also store every step's camera image (pixels) for image policies."""
+    obs_mode: ObsMode = "state"
+    """state; rgb: also store every step's camera image (pixels) for image policies, with the
+    robot's own state; rgb+state: the image and the full (privileged) state vector."""
     image_size: int = 64
-    """With rgb: side of the stored images (the 128x128 camera, area-downsampled; 0 keeps 128)."""
+    """With images: side of the stored images (the 128x128 camera area-downsampled; 0: 128)."""
     suite: str = "id"
     """Suite whose scene the demos are planned and recorded in (vlafail suites lists them)."""
 
@@ -59,8 +60,8 @@ def main(cmd: Demos) -> None:
     _, doc = load_dataset(path)
     lengths = doc["demo_lengths"]
     obs = doc.get("obs_mode", "state")
-    if obs == "rgb":
-        obs = f"rgb {doc['image_size']}x{doc['image_size']}"
+    if obs != "state":
+        obs = f"{obs} {doc['image_size']}x{doc['image_size']}"
     if doc.get("suite", "id") != "id":
         obs += f" observations, suite {doc['suite']}"
     else:

@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from vlafail_rl.data.config import RAY_INSTALL_HINT, CollectConfig
+from vlafail_rl.envs.obs_modes import has_images
 
 logger = logging.getLogger(__name__)
 
@@ -40,7 +41,7 @@ def _make_env(cfg_dict: dict[str, Any], schedule: list[int]):
         seed_schedule=schedule,
         end_on_success=c["protocol"] == "end-on-success",
         obs_mode=c["obs_mode"],
-        render_backend="cpu" if c["obs_mode"] == "rgb" else "none",
+        render_backend="cpu" if has_images(c["obs_mode"]) else "none",
         conditioning=c.get("conditioning"),
         control_mode=c.get("control_mode"),
         action_layout=c.get("action_layout"),

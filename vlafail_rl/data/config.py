@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 from vlafail_rl.detectors.acc_config import EMA_STARTS, ACCConfig
+from vlafail_rl.envs.obs_modes import OBS_MODES, ObsMode, has_images
 
 __all__ = [
     "ACC_STARTS",
@@ -30,7 +31,6 @@ PROTOCOLS = ("fixed-horizon", "end-on-success")
 ACC_STARTS = EMA_STARTS
 """ACC's EMA starts (see :func:`vlafail_rl.detectors.acc_scores`)."""
 RAY_INSTALL_HINT = "pip install -e '.[distributed]'"
-OBS_MODES = ("state", "rgb")
 CAMERA_SIZE = 128
 """Side of the ManiSkill task cameras (``base_camera``) that ``rgb`` observations read."""
 
@@ -62,14 +62,15 @@ class DemoConfig:
         start_seed: first seed tried; seeds are tried in increasing order.
         max_seeds: give up after trying this many seeds (None: 20 x ``num``).
         workers: parallel processes (each runs its own simulator).
-        obs_mode: ``"state"`` or ``"rgb"`` (also store every step's camera image as
+        obs_mode: ``"state"``, ``"rgb"`` (also store every step's camera image as
             ``pixels``; the state vector is then the one ``ManiSkillEnv(obs_mode="rgb")``
-            writes, without object poses).
-        image_size: with ``"rgb"``, the stored image side: the 128 x 128 camera image is
+            writes, without object poses) or ``"rgb+state"`` (the image and the full state
+            vector; :mod:`vlafail_rl.envs.obs_modes`).
+        image_size: with images, the stored image side: the 128 x 128 camera image is
             area-downsampled to it (0 keeps the camera's 128; must be a multiple of 8, as the
             policy's image encoder requires). Ignored with ``"state"``.
         suite: the suite whose scene the demos are planned and recorded in (default ``"id"``;
-            image-only suites need ``obs_mode="rgb"``). A suite registered at run time
+            image-only suites need an obs_mode with images). A suite registered at run time
             (:func:`~vlafail_rl.envs.registry.register_suite`) exists only in its own process,
             so it needs ``workers=1``.
     """
@@ -82,7 +83,7 @@ class DemoConfig:
     start_seed: int = 0
     max_seeds: int | None = None
     workers: int = 1
-    obs_mode: Literal["state", "rgb"] = "state"
+    obs_mode: ObsMode = "state"
     image_size: int = 64
     suite: str = "id"
 
@@ -104,7 +105,7 @@ class DemoConfig:
     @property
     def stored_image_size(self) -> int:
         """The side of the stored images (0 for state demos)."""
-        if self.obs_mode != "rgb":
+        if not has_images(self.obs_mode):
             return 0
         return self.image_size or CAMERA_SIZE
 
@@ -158,11 +159,11 @@ class CollectConfig:
     protocol: Literal["fixed-horizon", "end-on-success"] = "fixed-horizon"
     """Episode protocol: fixed-horizon (every episode runs to the horizon) or end-on-success
     (an episode ends at its first success; a failure runs to the horizon)."""
-    obs_mode: Literal["state", "rgb"] | None = None
+    obs_mode: ObsMode | None = None
     """The env's observations; None: what the policy reads (rgb for an image policy). A
     mode the policy cannot read is an error naming both."""
     image_size: int | None = None
-    """With rgb: the image side the policy must have been trained on (None: the policy's)."""
+    """With images: the image side the policy must have been trained on (None: the policy's)."""
     executed: int | None = None
     """R, actions executed per policy query (None: the policy's own). Another R runs the same
     checkpoint with a longer or shorter overlap H - R; thresholds are then R's own."""

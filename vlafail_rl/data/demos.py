@@ -25,6 +25,8 @@ observations, the same camera (``base_camera``, 128 x 128) and the same state ve
 area-downsampled to ``image_size`` (default 64: a quarter of the bytes, about 1.2 MB per
 PickCube demo) by :func:`~vlafail_rl.policies.module.resize_pixels`, the helper
 :class:`~vlafail_rl.policies.FlowPolicyActor` applies to camera images at run time.
+``obs_mode="rgb+state"`` stores the same images with the full state vector of ``"state"``
+(object poses included), as ``ManiSkillEnv(obs_mode="rgb+state")`` observes it.
 """
 
 from __future__ import annotations
@@ -61,6 +63,7 @@ from vlafail_rl.data.config import (
     DemoConfig,
     _check_image_size,
 )
+from vlafail_rl.envs.obs_modes import has_images, maniskill_obs_mode
 
 logger = logging.getLogger(__name__)
 
@@ -112,7 +115,7 @@ class _Recorder:
         self._last_pixels = self._last_object = None
         if isinstance(obs, torch.Tensor):  # "state" mode
             self._last_obs = obs[0].float().cpu()
-        elif isinstance(obs, dict) and "sensor_data" in obs:  # "rgb" mode
+        elif isinstance(obs, dict) and "sensor_data" in obs:  # "rgb" or "rgb+state" mode
             from mani_skill.utils.common import flatten_state_dict
 
             state = flatten_state_dict(
@@ -197,11 +200,12 @@ class _DemoMaker:
         self.ori_env = gym.make(
             self.spec.env_id, obs_mode="none", control_mode="pd_joint_pos", **common
         )
-        if obs_mode == "rgb":  # the camera renders on SAPIEN's CPU (or any) Vulkan device
+        if has_images(obs_mode):  # the camera renders on SAPIEN's CPU (or any) Vulkan device
             common["render_backend"] = "cpu"
+        mode = maniskill_obs_mode(obs_mode)
         self.env = _Recorder(
-            gym.make(self.spec.env_id, obs_mode=obs_mode, control_mode=self.control_mode, **common),
-            image_size=image_size if obs_mode == "rgb" else 0,
+            gym.make(self.spec.env_id, obs_mode=mode, control_mode=self.control_mode, **common),
+            image_size=image_size if has_images(obs_mode) else 0,
         )
 
     def solve(self, seed: int) -> list[torch.Tensor] | None:
@@ -534,7 +538,7 @@ def build_dataset(out_dir: str | Path, num: int | None = None, start_seed: int =
         seeds.append(int(meta["seed"]))
         lengths.append(int(meta["length"]))
     meta = first
-    keys = _STEP_KEYS + (("pixels",) if meta["obs_mode"] == "rgb" else ())
+    keys = _STEP_KEYS + (("pixels",) if has_images(meta["obs_mode"]) else ())
     if all("object_pos" in e for e in episodes):
         keys += ("object_pos",)
     data = TensorDict(
@@ -616,7 +620,7 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
     if obs_mode not in OBS_MODES:
         raise ValueError(f"{meta_path}: obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
     keys = {*_STEP_KEYS, "seed", "episode_id", "demo_length"}
-    if obs_mode == "rgb":
+    if has_images(obs_mode):
         keys.add("pixels")
     if doc.get("object_pos") is True:
         keys.add("object_pos")

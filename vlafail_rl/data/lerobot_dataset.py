@@ -3,8 +3,10 @@
 Runs in the LeRobot environment (``.venv-lerobot``; lerobot is imported when called). Each
 task's RGB demo dataset (``vlafail demos --obs-mode rgb``) gives one LeRobot episode per
 demonstration: its state (``observation.state``), its task-camera image (the camera feature,
-stored as images, not video), its action, and one instruction string per episode, cycling
-through the task's paraphrases so that every paraphrase is seen about equally often.
+stored as images, not video; the state is the robot's own with ``rgb`` demos and the full
+state vector, object poses included, with ``rgb+state`` ones), its action, and one
+instruction string per episode, cycling through the task's paraphrases so that every
+paraphrase is seen about equally often.
 
 Tasks whose state sizes differ share the largest: the others' states are zero-padded at the
 end, as :class:`~vlafail_rl.policies.lerobot.LeRobotChunkedPolicy` pads a smaller
@@ -65,12 +67,18 @@ def demos_to_lerobot(
         if not paraphrases or not all(isinstance(p, str) and p.strip() for p in paraphrases):
             raise ValueError(f"task {task!r} needs at least one non-empty instruction")
         data, doc = load_dataset(folder)
-        if doc.get("obs_mode", "state") != "rgb":
+        if doc.get("obs_mode", "state") == "state":
             raise ValueError(
                 f"{folder} holds state demos; a LeRobot VLA needs camera images: make them with "
-                "vlafail demos --obs-mode rgb"
+                "vlafail demos --obs-mode rgb (or rgb+state)"
             )
         loaded[task] = (data, doc, paraphrases)
+    modes = {doc["obs_mode"] for _, doc, _ in loaded.values()}
+    if len(modes) != 1:
+        raise ValueError(
+            f"the demo datasets disagree on obs_mode ({sorted(modes)}): one policy reads one "
+            "kind of observation"
+        )
     shapes = {
         (doc["action_dim"], tuple(data["pixels"].shape[-3:])) for data, doc, _ in loaded.values()
     }

@@ -64,6 +64,7 @@ logger = logging.getLogger(__name__)
 
 from vlafail_rl.data.config import BACKENDS, CollectConfig  # noqa: E402
 from vlafail_rl.detectors.acc_config import ACCConfig  # noqa: E402
+from vlafail_rl.envs.obs_modes import has_images  # noqa: E402
 
 _STEP_KEYS = {
     "observation": "observation",
@@ -143,7 +144,7 @@ def _write_episode(out: Path, index: int, traj: Any, meta: dict[str, str]) -> No
     for key, name in step_keys().items():
         if key in traj.keys(True):
             tensors[name] = traj.get(key).detach().cpu().float().contiguous()
-    if meta.get("obs_mode") == "rgb" and "pixels" in traj.keys():
+    if has_images(meta.get("obs_mode", "state")) and "pixels" in traj.keys():
         from vlafail_rl.policies import resize_pixels
 
         # what the policy saw at each query, once, at its own resolution (uint8; the
@@ -232,7 +233,7 @@ def episode_file_bytes(policy: Any, queries: int, obs_mode: str, image_size: int
     h, d = policy.chunk_length, policy.action_dim
     obs = int(getattr(policy, "obs_dim", 0) or 256)
     per_query = 4 * (obs + h * d + h * 3 + 16)
-    if obs_mode == "rgb":
+    if has_images(obs_mode):
         per_query += 3 * (image_size or 128) ** 2
     return queries * per_query + 4096  # header and metadata
 

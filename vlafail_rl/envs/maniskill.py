@@ -47,6 +47,7 @@ from torchrl.envs import EnvBase
 from vlafail_rl._seeds import env_episode_seed
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
 from vlafail_rl.envs.layout import ActionLayout
+from vlafail_rl.envs.obs_modes import OBS_MODES, has_images, maniskill_obs_mode
 from vlafail_rl.envs.registry import SuiteSpec, TaskSpec, get_suite, get_task, register_tasks
 
 __all__ = ["ManiSkillEnv", "reset_with_fresh_contacts"]
@@ -54,7 +55,6 @@ __all__ = ["ManiSkillEnv", "reset_with_fresh_contacts"]
 logger = logging.getLogger(__name__)
 
 _SIM_BACKENDS = ("physx_cpu", "physx_cuda")
-_OBS_MODES = ("state", "rgb")
 
 
 class _NoFullCollection:
@@ -137,7 +137,9 @@ class ManiSkillEnv(EnvBase):
         chunk: receding-horizon execution; None means one action per step.
         num_envs: environments in this instance (1 on ``physx_cpu``).
         sim_backend: ``"physx_cpu"`` or ``"physx_cuda"``.
-        obs_mode: ``"state"`` (flat vector) or ``"rgb"`` (camera images plus the state vector).
+        obs_mode: ``"state"`` (flat vector), ``"rgb"`` (camera images plus the robot's state)
+            or ``"rgb+state"`` (camera images plus the full state vector of ``"state"``); see
+            :mod:`vlafail_rl.envs.obs_modes`.
         control_mode: a ManiSkill control mode; defaults to the task's.
         action_layout: the policy acts in a wider action space shared by tasks of several
             control modes (:class:`~vlafail_rl.envs.layout.ActionLayout`): the env's actions
@@ -240,8 +242,8 @@ class ManiSkillEnv(EnvBase):
         self.external_perturbations = bool(external_perturbations)
         if sim_backend not in _SIM_BACKENDS:
             raise ValueError(f"sim_backend must be one of {_SIM_BACKENDS}, got {sim_backend!r}")
-        if obs_mode not in _OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {_OBS_MODES}, got {obs_mode!r}")
+        if obs_mode not in OBS_MODES:
+            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
         if num_envs < 1 or (sim_backend == "physx_cpu" and num_envs != 1):
             raise ValueError(
                 f"num_envs={num_envs}: physx_cpu simulates one env per process (batch CPU envs "
@@ -299,7 +301,7 @@ class ManiSkillEnv(EnvBase):
         self._env = gym.make(
             self.task_spec.env_id,
             num_envs=num_envs,
-            obs_mode=obs_mode,
+            obs_mode=maniskill_obs_mode(obs_mode),
             control_mode=self.control_mode,
             sim_backend=sim_backend,
             render_backend=render_backend,
@@ -544,7 +546,7 @@ class ManiSkillEnv(EnvBase):
         last = self.chunk.executed - 1
         for i in range(self.chunk.executed):
             # only the query's last observation is read: with rgb, render only that one
-            observe = i == last or self.obs_mode != "rgb" or self.observe_every_step
+            observe = i == last or not has_images(self.obs_mode) or self.observe_every_step
             raw, reward, success = self._sim_step(executed[:, i], observe=observe)
             total += reward.cpu().float()
         return self._pack(

@@ -52,6 +52,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
+from vlafail_rl.envs.obs_modes import has_images
+
 __all__ = [
     "IMAGE_ONLY_FAMILIES",
     "SUITES",
@@ -103,7 +105,8 @@ class TaskSpec:
 
 
 IMAGE_ONLY_FAMILIES: frozenset[str] = frozenset({"visual", "camera", "background", "photometric"})
-"""Suite families only images see (no change to physics or state): need ``obs_mode="rgb"``."""
+"""Suite families only images see (no change to physics or state): need an ``obs_mode`` with
+images (``"rgb"`` or ``"rgb+state"``)."""
 
 
 @dataclass(frozen=True)
@@ -174,8 +177,9 @@ class SuiteSpec:
         return self.family in IMAGE_ONLY_FAMILIES
 
     def offered_to(self, obs_mode: str) -> bool:
-        """Whether envs with ``obs_mode`` observations may run it (image-only need "rgb")."""
-        return not self.image_only or obs_mode == "rgb"
+        """Whether envs with ``obs_mode`` observations may run it (image-only suites need
+        images: ``"rgb"`` or ``"rgb+state"``)."""
+        return not self.image_only or has_images(obs_mode)
 
     def applies_to(self, task: TaskSpec) -> bool:
         if self.tasks is not None and task.name not in self.tasks:
@@ -569,7 +573,7 @@ def list_suites(task: str | TaskSpec, obs_mode: str = "state", language: bool = 
 def _image_only_message(suite: SuiteSpec, obs_mode: str) -> str:
     return (
         f"suite {suite.name!r} changes only what cameras see: {suite.family} suites need "
-        f"obs_mode='rgb', not {obs_mode!r}"
+        f"images (obs_mode='rgb' or 'rgb+state'), not {obs_mode!r}"
     )
 
 

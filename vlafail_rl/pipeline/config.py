@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 from vlafail_rl.data.config import ACC_STARTS
 from vlafail_rl.detectors.acc_config import ACCConfig
+from vlafail_rl.envs.obs_modes import ObsMode
 from vlafail_rl.training.config import MULTITASK_TASKS, PolicyArch
 
 __all__ = [
@@ -272,11 +273,13 @@ class PipelineConfig:
 
     tasks: tuple[str, ...] = ("PickCube",)
     """Tasks to run."""
-    obs_mode: Literal["state", "rgb"] = "state"
+    obs_mode: ObsMode = "state"
     """The policy's observations: state vectors, or camera images plus the robot state (rgb:
-    demos record images, the policy gets an image encoder, the image-only suites apply)."""
+    demos record images, the policy gets an image encoder, the image-only suites apply), or
+    images plus the full state vector (rgb+state: for a --ckpt-root policy trained so, such as
+    a LeRobot VLA; the project's trainer makes state and rgb policies)."""
     image_size: int = 64
-    """With obs_mode rgb: the image side the policy sees (the 128 x 128 camera image is
+    """With images: the image side the policy sees (the 128 x 128 camera image is
     area-downsampled to it); a multiple of 8 up to 128."""
     run_dir: Path = Path("runs/pipeline/default")
     """Where every stage writes its output (and its cache key)."""
@@ -320,6 +323,12 @@ class PipelineConfig:
                 f"obs_mode must be one of {', '.join(OBS_MODES)}; got {self.obs_mode!r}"
             )
         _check_image_size(self.image_size)
+        if self.obs_mode == "rgb+state" and self.ckpt_root is None:
+            raise ValueError(
+                "obs_mode='rgb+state' needs ckpt_root: the project's trainer makes 'state' and "
+                "'rgb' policies; give checkpoints trained on rgb+state demos (a LeRobot VLA "
+                "from scripts/lerobot_fine_tune_then_fit.py --obs-mode rgb+state)"
+            )
         if not self.tasks:
             raise ValueError("tasks names no task")
         _positive("pipeline", seeds=self.seeds, bootstrap_resamples=self.bootstrap_resamples)

@@ -190,9 +190,27 @@ def policy_batch(policy: ChunkedPolicy, source: TensorDictBase) -> TensorDict:
 
 
 def obs_mode_of(policy: ChunkedPolicy) -> str:
-    """``"rgb"`` for a policy that reads camera images (``"pixels"`` in ``in_keys``), else
-    ``"state"``."""
-    return "rgb" if "pixels" in policy.in_keys else "state"
+    """The env observations ``policy`` reads: its ``obs_mode`` attribute where it has one (an
+    image policy trained with the full state vector says ``"rgb+state"``), else ``"rgb"`` for
+    a policy that reads camera images (``"pixels"`` in ``in_keys``) and ``"state"``.
+
+    Raises:
+        ValueError: for an ``obs_mode`` attribute that is not an observation mode, or one
+            that disagrees with ``in_keys`` (images declared but not read, or the reverse).
+    """
+    from vlafail_rl.envs.obs_modes import has_images, validate_obs_mode
+
+    reads = "pixels" in policy.in_keys
+    declared = getattr(policy, "obs_mode", None)
+    if declared is None:
+        return "rgb" if reads else "state"
+    mode = validate_obs_mode(declared, f"{type(policy).__name__}.obs_mode")
+    if has_images(mode) != reads:
+        raise ValueError(
+            f"{type(policy).__name__} declares obs_mode={mode!r} but reads "
+            f"{list(policy.in_keys)}: a policy that reads 'pixels' needs an image mode"
+        )
+    return mode
 
 
 def conditioning_of(policy: Any) -> Any:
@@ -236,13 +254,14 @@ def check_env_inputs(
             f"{source} is a {need!r} policy (it reads {list(policy.in_keys)}) but the env was "
             f"asked for obs_mode={obs_mode!r}: use obs_mode={need!r} or a {obs_mode!r} policy"
         )
-    size = int(getattr(policy, "image_size", 0) or 0) if need == "rgb" else 0
+    images = need != "state"
+    size = int(getattr(policy, "image_size", 0) or 0) if images else 0
     if image_size is not None and need == "state" and image_size:
         raise ValueError(
             f"{source} is a 'state' policy: it reads no images, but image_size={image_size} "
             "was asked"
         )
-    if image_size is not None and need == "rgb" and size and image_size != size:
+    if image_size is not None and images and size and image_size != size:
         raise ValueError(
             f"{source} was trained on {size}x{size} images, not {image_size}x{image_size}: "
             f"use image_size={size} (or train a policy at {image_size})"

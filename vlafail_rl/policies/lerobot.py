@@ -69,6 +69,9 @@ class LeRobotChunkedPolicy:
         executed: actions executed per query, ``1 <= R < chunk_size``.
         camera: the camera feature the env's task camera feeds (default: the first one).
         noise_seed: the seed of ``a0*`` (``torch.Generator().manual_seed``).
+        obs_mode: the env observations it was trained on: ``"rgb"`` (the robot's own state)
+            or ``"rgb+state"`` (the full state vector, object poses included); collection
+            and evaluation build their envs so (:func:`~vlafail_rl.policies.obs_mode_of`).
         source: how errors name the policy (its folder).
 
     Raises:
@@ -90,8 +93,16 @@ class LeRobotChunkedPolicy:
         executed: int,
         camera: str | None = None,
         noise_seed: int = 0,
+        obs_mode: str = "rgb",
         source: str = "the LeRobot policy",
     ) -> None:
+        from vlafail_rl.envs.obs_modes import has_images
+
+        if not has_images(obs_mode):
+            raise ValueError(
+                f"obs_mode={obs_mode!r} for {source}: a LeRobot VLA reads camera images, so "
+                "'rgb' or 'rgb+state'"
+            )
         cfg = policy.config
         kind = getattr(cfg, "type", type(policy).__name__)
         cameras = list(getattr(cfg, "image_features", None) or [])
@@ -143,6 +154,7 @@ class LeRobotChunkedPolicy:
         if side[0] == side[1]:
             self.image_size = int(side[0])
         self.noise_seed = int(noise_seed)
+        self.obs_mode = obs_mode
         gen = torch.Generator().manual_seed(self.noise_seed)
         self.prior_noise = torch.randn(*self.noise_shape, generator=gen)
         self.device = next(policy.parameters()).device
@@ -279,15 +291,18 @@ def write_sidecar(
     executed: int,
     noise_seed: int = 0,
     camera: str | None = None,
+    obs_mode: str = "rgb",
 ) -> Path:
     """Writes ``vlafail.json`` into a LeRobot checkpoint folder (what the protocol needs that
-    LeRobot's files do not say)."""
+    LeRobot's files do not say: the instruction, R, the seed of ``a0*``, the camera and the
+    observation mode of the demos it was trained on)."""
     from vlafail_rl._io import atomic_write_text
 
     doc: dict[str, Any] = {"instruction": instruction, "executed": int(executed)}
     doc["noise_seed"] = int(noise_seed)
     if camera is not None:
         doc["camera"] = camera
+    doc["obs_mode"] = obs_mode
     return atomic_write_text(Path(path) / SIDECAR, json.dumps(doc, indent=2) + "\n")
 
 
@@ -349,6 +364,7 @@ def load_lerobot_policy(
         executed=executed,
         camera=side.get("camera"),
         noise_seed=int(side.get("noise_seed", 0)),
+        obs_mode=str(side.get("obs_mode", "rgb")),
         source=str(path),
     )
     return chunked, {"fingerprint": lerobot_fingerprint(path), "lerobot_type": cfg.type}

@@ -69,6 +69,8 @@ class RemotePolicy:
         for extra in ("image_size", "obs_dim"):
             if extra in spec:
                 setattr(self, extra, int(spec[extra]))
+        if isinstance(spec.get("obs_mode"), str):  # the env observations it was trained on
+            self.obs_mode = spec["obs_mode"]
         # an instruction-conditioned policy's observation layout (the collection's envs then
         # append the instruction); its text encoder stays on the server, which answers
         # check_instruction (a collection asks before it starts workers)

@@ -71,6 +71,8 @@ def policy_spec(policy: ChunkedPolicy) -> dict[str, Any]:
         value = getattr(policy, extra, None)
         if isinstance(value, int) and not isinstance(value, bool):
             spec[extra] = value
+    if isinstance(getattr(policy, "obs_mode", None), str):  # e.g. "rgb+state"
+        spec["obs_mode"] = policy.obs_mode
     from vlafail_rl.policies.interface import conditioning_of
 
     cond = conditioning_of(policy)

@@ -9,8 +9,9 @@ import torch
 from vlafail_rl._progress import progress as progress_bar
 from vlafail_rl.envs import ChunkConfig, make_env
 from vlafail_rl.envs.layout import ActionLayout
+from vlafail_rl.envs.obs_modes import has_images
 from vlafail_rl.policies.flow import FlowPolicy, NoiseMode
-from vlafail_rl.policies.interface import ChunkedPolicy, conditioning_of
+from vlafail_rl.policies.interface import ChunkedPolicy, conditioning_of, obs_mode_of
 from vlafail_rl.policies.module import FlowPolicyActor, as_chunked_policy
 
 __all__ = ["SuccessRate", "evaluate_success"]
@@ -75,9 +76,9 @@ def evaluate_success(
     :func:`~vlafail_rl.policies.checkpoint.trained_action_layout`).
     """
     c = as_chunked_policy(policy)
-    obs_mode = "rgb" if "pixels" in c.in_keys else "state"
+    obs_mode = obs_mode_of(c)  # "rgb" for an image policy, "rgb+state" where it says so
     if render_backend is None:
-        render_backend = "cpu" if obs_mode == "rgb" else "none"
+        render_backend = "cpu" if has_images(obs_mode) else "none"
     env = make_env(  # the ManiSkillEnv plus the suite's noise/latency transforms
         task,
         suite,

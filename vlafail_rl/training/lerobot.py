@@ -93,6 +93,7 @@ def finish_checkpoint(
     instruction: str,
     executed: int | None = None,
     noise_seed: int = 0,
+    obs_mode: str = "rgb",
 ) -> Path:
     """Makes a trained LeRobot checkpoint load in vlafail from anywhere: copies the backbone
     config of ``init`` (a tiny SmolVLA's ``vlm/``) in, points the config at it, and writes the
@@ -110,7 +111,7 @@ def finish_checkpoint(
     side = json.loads((init / SIDECAR).read_text()) if (init / SIDECAR).is_file() else {}
     r = executed or side.get("executed") or max(1, int(config["chunk_size"]) // 2)
     camera = side.get("camera")
-    return write_sidecar(trained, instruction, int(r), noise_seed, camera).parent
+    return write_sidecar(trained, instruction, int(r), noise_seed, camera, obs_mode).parent
 
 
 def _offline_env() -> dict[str, str]:
@@ -156,7 +157,15 @@ def prepare_policies(
 
     out, demo_root = Path(out), Path(demo_root)
     paraphrases = {t: list(instructions_of(t)) for t in tasks}
-    data_settings = {"demo_root": str(demo_root.resolve()), "tasks": list(tasks)}
+    docs = {t: load_dataset(demo_root / t)[1] for t in tasks}
+    obs_mode = str(docs[tasks[0]].get("obs_mode", "state"))
+    # keyed on the demos' content too: demos remade in place under the same folder are not
+    # the data an earlier stage was made from
+    data_settings = {
+        "demo_root": str(demo_root.resolve()),
+        "tasks": list(tasks),
+        "demos": {t: _digest(demo_root / t / "dataset.json") for t in tasks},
+    }
     dataset = out / "dataset"
     if not _reuse(dataset, dataset / "meta" / "info.json", data_settings):
         shutil.rmtree(dataset, ignore_errors=True)
@@ -169,8 +178,8 @@ def prepare_policies(
     }
     init = out / "init"
     if not _reuse(init, init / "model.safetensors", policy_settings):
-        obs_dim = max(load_dataset(demo_root / t)[1]["obs_dim"] for t in tasks)
-        action_dim = load_dataset(demo_root / tasks[0])[1]["action_dim"]
+        obs_dim = max(docs[t]["obs_dim"] for t in tasks)
+        action_dim = docs[tasks[0]]["action_dim"]
         build_tiny_smolvla(
             init,
             state_dim=obs_dim,
@@ -203,14 +212,14 @@ def prepare_policies(
             extra=unfreeze,
         )
         _record(out / "train", train_settings)
-    finish_checkpoint(trained, init, paraphrases[tasks[0]][0], executed)
+    finish_checkpoint(trained, init, paraphrases[tasks[0]][0], executed, obs_mode=obs_mode)
     folders = {}
     for task in tasks:
         folder = out / "policies" / task / "lerobot"
         shutil.rmtree(folder, ignore_errors=True)
         shutil.copytree(trained, folder, copy_function=_link_or_copy)
         (folder / "vlafail.json").unlink()  # its own: the task's instruction
-        write_sidecar_for(folder, paraphrases[task][0], executed)
+        write_sidecar_for(folder, paraphrases[task][0], executed, obs_mode)
         folders[task] = folder
     return folders
 
@@ -219,15 +228,25 @@ STAGE_RECORD = "vlafail_stage.json"
 """Written in each stage folder of :func:`prepare_policies`: the settings it was made with."""
 
 
+def _digest(path: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
 def _reuse(stage: Path, done: Path, settings: dict) -> bool:
     """Whether ``stage`` is finished (``done`` exists) with ``settings``. A stage finished
-    before the record existed is reused as it is; one with other settings is refused."""
+    before the record existed is reused as it is, and so is one whose record lacks a setting
+    recorded since (with a warning naming it); one with other settings is refused."""
     if not done.is_file():
         return False
     record = stage / STAGE_RECORD
     if record.is_file():
         had = json.loads(record.read_text())
-        differ = {k: (had.get(k), v) for k, v in settings.items() if had.get(k) != v}
+        unknown = [k for k in settings if k not in had]
+        if unknown:
+            logger.warning("%s was recorded before %s were: reusing it", stage, unknown)
+        differ = {k: (had[k], v) for k, v in settings.items() if k in had and had[k] != v}
         if differ:
             said = ", ".join(f"{k}={old!r} there, {new!r} now" for k, (old, new) in differ.items())
             raise ValueError(
@@ -245,10 +264,10 @@ def _record(stage: Path, settings: dict) -> None:
     atomic_write_text(stage / STAGE_RECORD, json.dumps(settings, indent=2) + "\n")
 
 
-def write_sidecar_for(folder: Path, instruction: str, executed: int) -> None:
+def write_sidecar_for(folder: Path, instruction: str, executed: int, obs_mode: str) -> None:
     from vlafail_rl.policies.lerobot import write_sidecar
 
-    write_sidecar(folder, instruction, executed, 0, "observation.images.base")
+    write_sidecar(folder, instruction, executed, 0, "observation.images.base", obs_mode)
 
 
 def _link_or_copy(src: str, dst: str) -> None:

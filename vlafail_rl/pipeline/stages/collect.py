@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from vlafail_rl._seeds import PipelineSeeds
+from vlafail_rl.envs.obs_modes import has_images
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.results import AccVmin, Collection, LLMDFits, Thresholds, Trained
@@ -115,7 +116,7 @@ def _collect_stages(
                 thresholds=None if what.thresholds is None else Path(what.thresholds.path),
                 acc=cfg.acc.config(r, vmin.v_min),
                 obs_mode=cfg.obs_mode,
-                image_size=cfg.image_size if cfg.obs_mode == "rgb" else None,
+                image_size=cfg.image_size if has_images(cfg.obs_mode) else None,
                 executed=what.executed,
                 noise=cfg.collect.noise,
             )

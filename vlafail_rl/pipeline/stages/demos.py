@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from vlafail_rl.envs.obs_modes import has_images
 from vlafail_rl.pipeline.cache import StageCache, file_digest
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.results import Demos
@@ -38,14 +39,14 @@ def _demos_stage(cfg: PipelineConfig, task: str, cache: StageCache) -> Demos:
 
 
 def _image_inputs(cfg: PipelineConfig, task: str) -> dict[str, Any]:
-    """rgb demos also record the object's position (a training target of the image
+    """Image demos also record the object's position (a training target of the image
     encoder), seen through the task's camera; state demos add nothing to the key."""
     from vlafail_rl.envs.registry import image_camera
 
-    if cfg.obs_mode != "rgb":
+    if not has_images(cfg.obs_mode):
         return {}
     return {
-        "obs_mode": "rgb",
+        "obs_mode": cfg.obs_mode,
         "image_size": cfg.image_size,
         "object_pos": True,
         "camera": image_camera(task),
@@ -59,9 +60,10 @@ def _external_demos(cfg: PipelineConfig, task: str, cache: StageCache) -> Demos:
     path = Path(cfg.demo_root) / task  # type: ignore[arg-type]
     _, doc = load_dataset(path)
     have = doc.get("obs_mode", "state")
-    if have != cfg.obs_mode or (have == "rgb" and doc.get("image_size") != cfg.image_size):
-        size = f" at {doc.get('image_size')}x{doc.get('image_size')}" if have == "rgb" else ""
-        want = f" at {cfg.image_size}x{cfg.image_size}" if cfg.obs_mode == "rgb" else ""
+    images = has_images(have)
+    if have != cfg.obs_mode or (images and doc.get("image_size") != cfg.image_size):
+        size = f" at {doc.get('image_size')}x{doc.get('image_size')}" if images else ""
+        want = f" at {cfg.image_size}x{cfg.image_size}" if has_images(cfg.obs_mode) else ""
         raise ValueError(
             f"{path} holds {have!r} demos{size}, but the run has obs_mode={cfg.obs_mode!r}{want}"
         )

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from vlafail_rl._io import read_json
+from vlafail_rl.envs.obs_modes import has_images
 from vlafail_rl.pipeline.cache import StageCache
 from vlafail_rl.pipeline.config import PipelineConfig
 from vlafail_rl.pipeline.stages.results import Demos, Trained, coerce
@@ -95,7 +96,8 @@ def _external_checkpoint(cfg: PipelineConfig, task: str, cache: StageCache) -> T
     ckpt = Path(cfg.ckpt_root) / task / "checkpoint"  # type: ignore[arg-type]
     # any registered checkpoint format: its own loader says what identifies it
     policy, meta = load_chunked_policy(ckpt)
-    check_env_inputs(policy, cfg.obs_mode, cfg.image_size if cfg.obs_mode == "rgb" else None, ckpt)
+    size = cfg.image_size if has_images(cfg.obs_mode) else None
+    check_env_inputs(policy, cfg.obs_mode, size, ckpt)
     inputs = {"external": str(ckpt), "fingerprint": meta["fingerprint"]}
     summary_path = ckpt.parent / "summary.json"
     summary = read_json(summary_path, "training summary") if summary_path.is_file() else {}
