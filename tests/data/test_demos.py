@@ -203,3 +203,23 @@ def test_skipping_the_planning_envs_success_checks_changes_no_demo(monkeypatch):
         assert skipped[seed]["ok"] == checked[seed]["ok"], seed
         a, b = skipped[seed].get("tensors", {}), checked[seed].get("tensors", {})
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), seed
+
+
+def test_rgb_plus_state_demos_hold_the_state_demos_vector_and_the_image(tmp_path):
+    """rgb+state demos store the very state vector a state demo of the same seed stores (the
+    cube's pose and the goal included, which rgb demos lack) beside the camera image."""
+    from vlafail_rl.data.demos import make_demo
+
+    state = make_demo("PushCube", 0, obs_mode="state")
+    both = make_demo("PushCube", 0, obs_mode="rgb+state", image_size=32)
+    assert state["ok"] and both["ok"] and state["length"] == both["length"]
+    assert torch.equal(both["tensors"]["obs"], state["tensors"]["obs"])
+    assert torch.equal(both["tensors"]["action"], state["tensors"]["action"])
+    pixels = both["tensors"]["pixels"]
+    assert pixels.dtype == torch.uint8 and pixels.shape[1:] == (32, 32, 3)
+    assert "pixels" not in state["tensors"]
+    out = generate_demos(
+        DemoConfig(task="PushCube", num=1, out_dir=tmp_path / "d", obs_mode="rgb+state")
+    )
+    data, doc = load_dataset(out)
+    assert doc["obs_mode"] == "rgb+state" and doc["obs_dim"] == 35 and "pixels" in data.keys()

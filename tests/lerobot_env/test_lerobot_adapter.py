@@ -195,3 +195,35 @@ def test_finer_patches_give_the_policy_more_image_tokens(tmp_path):
     assert tokens == {16: 4, 8: 16}
     with pytest.raises(ValueError, match="image_size=64, patch_size=12"):
         tiny_smolvla(tmp_path / "bad", patch_size=12)
+
+
+def test_the_observation_mode_travels_from_the_sidecar_to_the_client(smolvla_dir, tmp_path):
+    """A policy trained on rgb+state demos says so in its sidecar; the adapter, the served
+    spec and the remote client carry it, so the client's envs observe the full state (a
+    silently zero-padded robot-only state is what it would get otherwise)."""
+    import shutil
+
+    from vlafail_rl.policies import obs_mode_of
+    from vlafail_rl.policies.interface import check_env_inputs
+    from vlafail_rl.policies.lerobot import SIDECAR, write_sidecar
+
+    plain, _ = load_chunked_policy(smolvla_dir)
+    assert obs_mode_of(plain) == "rgb"  # a sidecar written before obs_mode: rgb
+    folder = tmp_path / "privileged"
+    shutil.copytree(smolvla_dir, folder)
+    side = json.loads((folder / SIDECAR).read_text())
+    write_sidecar(folder, side["instruction"], side["executed"], obs_mode="rgb+state")
+    policy, meta = load_chunked_policy(folder)
+    assert policy.obs_mode == "rgb+state" and obs_mode_of(policy) == "rgb+state"
+    with PolicyServer(policy, meta, max_batch=1) as server:
+        remote = RemotePolicy(server.url, server.token)
+        assert obs_mode_of(remote) == "rgb+state"
+        assert check_env_inputs(remote, None, None) == ("rgb+state", 64)
+        with pytest.raises(ValueError, match=r"is a 'rgb\+state' policy .* obs_mode='rgb'"):
+            check_env_inputs(remote, "rgb", None, "the served policy")
+        remote.close()
+    lerobot_policy, pre, post = policy.module, policy.pre, policy.post
+    with pytest.raises(ValueError, match=r"obs_mode='state' for .*: a LeRobot VLA reads camera"):
+        LeRobotChunkedPolicy(
+            lerobot_policy, pre, post, instruction="push", executed=4, obs_mode="state"
+        )

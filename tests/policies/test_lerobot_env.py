@@ -99,6 +99,13 @@ def _stages_are_reused_or_refused(out, lerobot_python):
     assert other.returncode != 0
     assert "init was made with other settings (width=128 there, 64 now)" in other.stderr
     assert record.stat().st_mtime_ns == trained_at  # and nothing was overwritten
+    # demos remade in place under the same folder are other data: refused, naming them
+    meta = out / "demos" / "PushCube" / "dataset.json"
+    meta.write_text(meta.read_text() + "\n")
+    remade = subprocess.run([*cmd, "128"], cwd=ROOT, capture_output=True, text=True)
+    assert remade.returncode != 0
+    assert "dataset was made with other settings (demos=" in remade.stderr
+    assert record.stat().st_mtime_ns == trained_at
 
 
 def _scored_through_the_servers(result, out, lerobot_python, tmp_path):
@@ -147,6 +154,7 @@ def _scored_through_the_servers(result, out, lerobot_python, tmp_path):
         trained / "PushCube" / "lerobot" / "model.safetensors"
     )
     policy, meta = policies["PushCube"]
+    assert policy.obs_mode == "rgb"  # trained on rgb demos: the sidecar says so
     g = torch.Generator().manual_seed(0)
     frames = TensorDict(
         {

@@ -573,7 +573,7 @@ def list_suites(task: str | TaskSpec, obs_mode: str = "state", language: bool = 
 def _image_only_message(suite: SuiteSpec, obs_mode: str) -> str:
     return (
         f"suite {suite.name!r} changes only what cameras see: {suite.family} suites need "
-        f"images (obs_mode='rgb' or 'rgb+state'), not {obs_mode!r}"
+        f"obs_mode='rgb', not {obs_mode!r} (or 'rgb+state': the image and the full state)"
     )
 
 
