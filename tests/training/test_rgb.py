@@ -247,6 +247,17 @@ def test_fit_llmd_on_rgb_data_depends_on_the_pixels(rgb_trained, rgb_demos, tmp_
     changed = policy.last_layer_features(obs[:4], 255 - pixels[:4])
     assert (changed - feats[:4].float()).abs().max() > 1e-3
     assert not torch.allclose(stats.score(changed), stats.score(feats[:4].float()))
+    # demos of another image mode hold another state vector: refused before any fit
+    import json
+    import shutil
+
+    other = tmp_path / "other" / "PickCube"
+    shutil.copytree(rgb_demos, other)
+    doc = json.loads((other / "dataset.json").read_text())
+    (other / "dataset.json").write_text(json.dumps({**doc, "obs_mode": "rgb+state"}))
+    with pytest.raises(ValueError, match=r"is a 'rgb' policy but .* holds 'rgb\+state' demos"):
+        fit_llmd_from_files(summary["checkpoint"], other, tmp_path / "t.safetensors")
+    assert not (tmp_path / "t.safetensors").exists()
 
 
 @pytest.mark.slow

@@ -19,6 +19,7 @@ from vlafail_rl.policies import (
     as_chunked_policy,
     load_chunked_policy,
     noise_from_seed,
+    obs_mode_of,
 )
 
 __all__ = ["fit_llmd", "fit_llmd_from_files"]
@@ -117,6 +118,12 @@ def fit_llmd_from_files(
     dataset, doc = load_dataset(data)
     obs = torch.as_tensor(dataset["obs"]).reshape(-1, dataset["obs"].shape[-1])
     pixels = None
+    need, have = obs_mode_of(policy), doc.get("obs_mode", "state")
+    if need != "state" and have not in (need, "state"):
+        raise ValueError(
+            f"{ckpt} is a {need!r} policy but {data} holds {have!r} demos, whose state vector "
+            f"is another one: fit on {need!r} demos (vlafail demos --obs-mode {need})"
+        )
     if "pixels" in policy.in_keys:
         if "pixels" not in dataset.keys():
             raise ValueError(
