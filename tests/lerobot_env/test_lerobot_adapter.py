@@ -227,3 +227,33 @@ def test_the_observation_mode_travels_from_the_sidecar_to_the_client(smolvla_dir
         LeRobotChunkedPolicy(
             lerobot_policy, pre, post, instruction="push", executed=4, obs_mode="state"
         )
+
+
+def test_a_state_larger_than_smolvlas_default_32_entries_is_taken(tmp_path):
+    """PickCube's full state vector (rgb+state) has 42 entries; SmolVLA pads the state to
+    max_state_dim, 32 by default, so the builder raises it to the state's size."""
+    from lerobot_helpers import ACTION, INSTRUCTIONS, SIDE
+
+    from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla
+
+    folder = build_tiny_smolvla(
+        tmp_path / "wide", state_dim=42, action_dim=ACTION, instructions=INSTRUCTIONS,
+        image_size=SIDE, chunk_size=8, executed=4,
+    )  # fmt: skip
+    policy, _ = load_chunked_policy(folder)
+    assert policy.obs_dim == 42 and policy.module.config.max_state_dim == 42
+    g = torch.Generator().manual_seed(0)
+    from tensordict import TensorDict
+
+    frames = TensorDict(
+        {
+            "observation": torch.randn(2, 42, generator=g),
+            "pixels": torch.randint(0, 256, (2, SIDE, SIDE, 3), generator=g, dtype=torch.uint8),
+        },
+        [2],
+    )
+    chunk = policy.predict_action_chunk(frames, policy.prior_noise.expand(2, 8, 32))
+    assert chunk.shape == (2, 8, ACTION) and torch.isfinite(chunk).all()
+    changed = frames.clone()
+    changed["observation"][:, 40] += 1.0  # an entry past the default 32 reaches the policy
+    assert not torch.equal(policy.llmd_features(changed), policy.llmd_features(frames))

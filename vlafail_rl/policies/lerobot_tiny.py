@@ -149,6 +149,9 @@ def build_tiny_smolvla(
         chunk_size=chunk_size,
         n_action_steps=executed,
         num_vlm_layers=layers,
+        # SmolVLA zero-pads the state to max_state_dim (32 by default) before projecting it:
+        # a larger state (PickCube's full state vector has 42 entries) needs a larger one
+        max_state_dim=max(32, int(state_dim)),
         resize_imgs_with_padding=(image_size, image_size),
         device="cpu",
         input_features={
