@@ -69,7 +69,8 @@ def test_rgb_pipeline_runs_on_images_up_to_calibration(tmp_path):
 
 
 def test_rgb_settings_are_checked_at_the_boundary(tmp_path):
-    with pytest.raises(ValueError, match="obs_mode must be one of state, rgb; got 'depth'"):
+    modes = r"state, rgb, rgb\+state"
+    with pytest.raises(ValueError, match=f"obs_mode must be one of {modes}; got 'depth'"):
         PipelineConfig(obs_mode="depth")
     with pytest.raises(ValueError, match=r"image_size must be 0 .* got 30"):
         PipelineConfig(obs_mode="rgb", image_size=30)
