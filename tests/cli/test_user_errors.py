@@ -195,7 +195,7 @@ def test_episode_files_renamed_with_nan_or_stray_are_named(ckpt, tmp_path, capsy
     [
         (("pipeline", "quick", "--protocol", "until-done"), ("fixed-horizon", "end-on-success")),
         (("pipeline", "quick", "--acc.start", "one"), ("zero", "debiased")),
-        (("pipeline", "quick", "--obs-mode", "depth"), ("state", "rgb")),
+        (("pipeline", "quick", "--obs-mode", "depth"), ("state", "rgb", "rgb+state")),
         (("collect", "--ckpt", "c", "--stats", "s", "--protocol", "x"), ("end-on-success",)),
         (("collect", "--ckpt", "c", "--stats", "s", "--acc-start", "x"), ("debiased",)),
     ],
