@@ -155,6 +155,16 @@ def serve(args: Args, folders: dict[str, Path]) -> dict[str, subprocess.Popen]:
     return servers
 
 
+def measured_before(path: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """``summary`` with the ID success an earlier run measured and wrote to ``path``, where
+    that run had this very checkpoint and training (a rerun without evaluation, e.g. to run
+    the pipeline, must not erase it); else ``summary`` as it is."""
+    had = json.loads(path.read_text()) if path.is_file() else {}
+    if any(had.get(k) != v for k, v in summary.items()):
+        return summary
+    return {**summary, **{k: had[k] for k in ("id_success", "eval_episodes") if k in had}}
+
+
 def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
     """Every stage; the policy servers it starts go into ``servers`` (the caller stops them)."""
     demo_root = args.demo_root or args.out / "demos"
@@ -179,6 +189,9 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
         address = args.out / "policies" / task / "checkpoint"
         summary: dict[str, Any] = {"checkpoint": str(folders[task])}
         summary["train_seconds"] = train_seconds
+        path = address.parent / "summary.json"
+        if not args.eval_episodes:
+            summary = measured_before(path, summary)
         if args.eval_episodes:
             policy, _ = load_chunked_policy(address)
             rate = evaluate_success(policy, task, "id", args.eval_episodes)  # from a0*
@@ -186,7 +199,7 @@ def run(args: Args, servers: dict[str, subprocess.Popen]) -> dict[str, Any]:
             summary["id_success"] = rate.rate
             summary["eval_episodes"] = args.eval_episodes
             print(f"{task}: ID success {summary['id_success']:.0%}", flush=True)
-        (address.parent / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        path.write_text(json.dumps(summary, indent=2) + "\n")
         summaries[task] = summary
     if not args.pipeline:
         return {"summaries": summaries}
