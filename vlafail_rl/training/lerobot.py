@@ -153,6 +153,7 @@ def prepare_policies(
     from vlafail_rl.data.demos import load_dataset
     from vlafail_rl.data.lerobot_dataset import demos_to_lerobot
     from vlafail_rl.envs.instructions import instructions_of
+    from vlafail_rl.pipeline.cache import file_digest  # the pipeline's key of a demo dataset
     from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla
 
     out, demo_root = Path(out), Path(demo_root)
@@ -164,7 +165,7 @@ def prepare_policies(
     data_settings = {
         "demo_root": str(demo_root.resolve()),
         "tasks": list(tasks),
-        "demos": {t: _digest(demo_root / t / "dataset.json") for t in tasks},
+        "demos": {t: file_digest(demo_root / t / "dataset.json") for t in tasks},
     }
     dataset = out / "dataset"
     if not _reuse(dataset, dataset / "meta" / "info.json", data_settings):
@@ -226,12 +227,6 @@ def prepare_policies(
 
 STAGE_RECORD = "vlafail_stage.json"
 """Written in each stage folder of :func:`prepare_policies`: the settings it was made with."""
-
-
-def _digest(path: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def _reuse(stage: Path, done: Path, settings: dict) -> bool:
