@@ -153,7 +153,6 @@ def prepare_policies(
     from vlafail_rl.data.demos import load_dataset
     from vlafail_rl.data.lerobot_dataset import demos_to_lerobot
     from vlafail_rl.envs.instructions import instructions_of
-    from vlafail_rl.pipeline.cache import file_digest  # the pipeline's key of a demo dataset
     from vlafail_rl.policies.lerobot_tiny import build_tiny_smolvla
 
     out, demo_root = Path(out), Path(demo_root)
@@ -165,7 +164,7 @@ def prepare_policies(
     data_settings = {
         "demo_root": str(demo_root.resolve()),
         "tasks": list(tasks),
-        "demos": {t: file_digest(demo_root / t / "dataset.json") for t in tasks},
+        "demos": {t: _digest(demo_root / t / "dataset.json") for t in tasks},
     }
     dataset = out / "dataset"
     if not _reuse(dataset, dataset / "meta" / "info.json", data_settings):
@@ -227,6 +226,14 @@ def prepare_policies(
 
 STAGE_RECORD = "vlafail_stage.json"
 """Written in each stage folder of :func:`prepare_policies`: the settings it was made with."""
+
+
+def _digest(path: Path) -> str:
+    """sha256 (16 hex digits) of a file, as the pipeline keys a demo dataset
+    (``vlafail_rl.pipeline.cache.file_digest``, a layer above training)."""
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def _reuse(stage: Path, done: Path, settings: dict) -> bool:
