@@ -169,6 +169,17 @@ def _scored_through_the_servers(result, out, lerobot_python, tmp_path):
         checkpoint_fingerprint=meta["fingerprint"],
         noise_seed=policy.noise_seed,
     ).save(stats)
+    # another a0* seed (the pipeline's --seeds): the served policy gets noise per query
+    from vlafail_rl.training import fit_llmd
+
+    other = fit_llmd(
+        policy,
+        frames["observation"],
+        meta["fingerprint"],
+        pixels=frames["pixels"],
+        noise_seed=policy.noise_seed + 1,
+    )
+    assert other.noise_seed == policy.noise_seed + 1 and other.num_samples == 32
     rollouts = tmp_path / "rollouts"
     cfg = CollectConfig(
         ckpt=out / "policies" / "PushCube" / "checkpoint",

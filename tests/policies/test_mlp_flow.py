@@ -246,6 +246,33 @@ def test_policy_actor_fit_llmd_and_pickled_copies_work_through_the_protocol():
     torch.testing.assert_close(q.llmd_features(_batch()), p.llmd_features(_batch()), rtol=0, atol=0)
 
 
+def test_fit_llmd_under_another_seed_hands_each_batch_noise_per_query():
+    """The protocol's noise is ``[B, H, D_noise]`` (a LeRobot policy refuses ``[H, D]``):
+    fit_llmd under another a0* seed passes every batch its own expanded noise, and the fit
+    equals one over features computed by hand under noise_from_seed."""
+    p = _policy()
+    own = p.llmd_features
+    shapes = []
+
+    def strict(batch, noise=None):
+        shapes.append(None if noise is None else tuple(noise.shape))
+        if noise is not None and tuple(noise.shape) != (batch.shape[0], H, D):
+            raise ValueError(f"noise of shape {tuple(noise.shape)} for {batch.shape[0]} queries")
+        return own(batch, noise)
+
+    p.llmd_features = strict  # the instance's method, wrapped (no mock of the math)
+    obs = torch.randn(7, OBS)
+    stats = fit_llmd(p, obs, "fp", batch_size=4, noise_seed=p.noise_seed + 1)
+    assert shapes == [(4, H, D), (3, H, D)] and stats.noise_seed == p.noise_seed + 1
+    noise = noise_from_seed(p, p.noise_seed + 1).expand(7, H, D)
+    by_hand = LLMDStatistics.fit([own(TensorDict({"observation": obs}, [7]), noise)])
+    batch = _batch()
+    torch.testing.assert_close(stats.score(own(batch)), by_hand.score(own(batch)))
+    shapes.clear()
+    fit_llmd(p, obs, "fp", batch_size=4)  # its own a0*: the policy's default, no noise given
+    assert shapes == [None, None]
+
+
 def _dataset(root, n: int = 6, steps: int = 20):
     """A demo dataset built by the real build_dataset; each demo holds one state and one
     action, a function of it, so every chunk is determined by its observation."""

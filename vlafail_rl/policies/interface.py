@@ -13,7 +13,7 @@ policy provides:
 - ``predict_action_chunk(batch, noise=None)``: a chunk ``[B, H, D]`` in the env's action
   units, from the given prior noise ``[B, H, D_noise]`` (None: random);
 - ``llmd_features(batch, noise=None)``: the last-layer features ``[B, H, F]`` at the first
-  denoising call of a chunk, from ``noise`` (None: ``prior_noise``).
+  denoising call of a chunk, from ``noise`` ``[B, H, D_noise]`` (None: ``prior_noise``).
 
 Optional capabilities, used when present:
 

@@ -40,8 +40,10 @@ def _feature_batches(
     ):
         stop = min(start + batch_size, n)
         batch = TensorDict({k: v[start:stop] for k, v in inputs.items()}, batch_size=[stop - start])
+        # the protocol's noise is per query, [B, H, D_noise] (a LeRobot policy refuses [H, D])
+        given = None if noise is None else noise.expand(stop - start, *noise.shape)
         with torch.no_grad():
-            yield policy.llmd_features(batch, noise)
+            yield policy.llmd_features(batch, given)
 
 
 def fit_llmd(

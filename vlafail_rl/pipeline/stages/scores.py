@@ -217,7 +217,8 @@ class _Scorer:
         s = {d: e.steps[d].reshape(-1) for d in detector_names("live") if d in e.steps}
         if self.seed:
             with torch.no_grad():
-                s["llmd"] = self.stats.score(self.policy.llmd_features(batch, self.noise))
+                noise = self.noise.expand(batch.shape[0], *self.noise.shape)  # per query
+                s["llmd"] = self.stats.score(self.policy.llmd_features(batch, noise))
         if self.global_stats is not None:
             with torch.no_grad():
                 s["llmd_global"] = self.global_stats.score(self.policy.llmd_features(batch))
