@@ -8,11 +8,13 @@
   them. The lock ends with its process, so a lock file left behind is taken over.
 - :func:`read_json`, :func:`check_output_dir`, :func:`check_output_file`: errors that name the
   file and say what was expected, instead of tracebacks; :func:`json_dumps`: strict JSON.
+- :func:`file_digest`: the content key of a file (how stages key the data they read).
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -35,6 +37,7 @@ __all__ = [
     "check_output_dir",
     "check_output_file",
     "check_writable",
+    "file_digest",
     "free_bytes",
     "json_dumps",
     "load_tensors",
@@ -176,6 +179,15 @@ def atomic_write(path: str | Path, writer: Callable[[Path], Any]) -> Path:
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Writes ``text`` to ``path`` atomically (see :func:`atomic_write`)."""
     return atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def file_digest(path: str | Path) -> str:
+    """sha256 (first 16 hex digits) of a file's bytes, read in blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()[:16]
 
 
 def read_json(path: str | Path, what: str = "JSON file") -> dict[str, Any]:

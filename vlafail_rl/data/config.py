@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 from vlafail_rl.detectors.acc_config import EMA_STARTS, ACCConfig
-from vlafail_rl.envs.obs_modes import OBS_MODES, ObsMode, has_images
+from vlafail_rl.envs.obs_modes import OBS_MODES, ObsMode, has_images, validate_obs_mode
 
 __all__ = [
     "ACC_STARTS",
@@ -97,8 +97,7 @@ class DemoConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         if self.start_seed < 0:
             raise ValueError(f"start_seed must be >= 0, got {self.start_seed}")
-        if self.obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {self.obs_mode!r}")
+        validate_obs_mode(self.obs_mode)
         _check_image_size(self.image_size)
         get_suite(self.task, self.suite, self.obs_mode)  # naming the valid suites
 
@@ -202,8 +201,8 @@ class CollectConfig:
                 f"acc_start must be one of {', '.join(ACC_STARTS)}; got {self.acc_start!r}"
             )
         check_protocol(self.protocol)
-        if self.obs_mode is not None and self.obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES} or None, got {self.obs_mode!r}")
+        if self.obs_mode is not None:
+            validate_obs_mode(self.obs_mode, "obs_mode (or None: the policy's)")
         if self.image_size is not None:
             _check_image_size(self.image_size)
         if self.executed is not None and (

@@ -59,11 +59,10 @@ __all__ = [
 ]
 
 from vlafail_rl.data.config import (
-    OBS_MODES,
     DemoConfig,
     _check_image_size,
 )
-from vlafail_rl.envs.obs_modes import has_images, maniskill_obs_mode
+from vlafail_rl.envs.obs_modes import has_images, maniskill_obs_mode, validate_obs_mode
 
 logger = logging.getLogger(__name__)
 
@@ -295,8 +294,7 @@ def make_demo(
     ``suite`` other than ``"id"`` plans in a physically perturbed task: the evidence that an
     OOD setup remains solvable. ``obs_mode`` and ``image_size`` as in :class:`DemoConfig`.
     """
-    if obs_mode not in OBS_MODES:
-        raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+    validate_obs_mode(obs_mode)
     _check_image_size(image_size)
     return _DemoMaker(task, control_mode, horizon, suite, obs_mode, image_size).make(seed)
 
@@ -617,8 +615,7 @@ def load_dataset(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
         if not isinstance(doc.get(key), kind) or doc[key] < 1:
             raise ValueError(f"{meta_path}: {key} must be a positive integer, got {doc.get(key)!r}")
     obs_mode = doc.get("obs_mode", "state")
-    if obs_mode not in OBS_MODES:
-        raise ValueError(f"{meta_path}: obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+    validate_obs_mode(obs_mode, f"{meta_path}: obs_mode")
     keys = {*_STEP_KEYS, "seed", "episode_id", "demo_length"}
     if has_images(obs_mode):
         keys.add("pixels")

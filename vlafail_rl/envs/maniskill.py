@@ -47,7 +47,7 @@ from torchrl.envs import EnvBase
 from vlafail_rl._seeds import env_episode_seed
 from vlafail_rl.envs.chunking import ChunkConfig, chunk_to_ee_positions
 from vlafail_rl.envs.layout import ActionLayout
-from vlafail_rl.envs.obs_modes import OBS_MODES, has_images, maniskill_obs_mode
+from vlafail_rl.envs.obs_modes import has_images, maniskill_obs_mode, validate_obs_mode
 from vlafail_rl.envs.registry import SuiteSpec, TaskSpec, get_suite, get_task, register_tasks
 
 __all__ = ["ManiSkillEnv", "reset_with_fresh_contacts"]
@@ -242,8 +242,7 @@ class ManiSkillEnv(EnvBase):
         self.external_perturbations = bool(external_perturbations)
         if sim_backend not in _SIM_BACKENDS:
             raise ValueError(f"sim_backend must be one of {_SIM_BACKENDS}, got {sim_backend!r}")
-        if obs_mode not in OBS_MODES:
-            raise ValueError(f"obs_mode must be one of {OBS_MODES}, got {obs_mode!r}")
+        validate_obs_mode(obs_mode)
         if num_envs < 1 or (sim_backend == "physx_cpu" and num_envs != 1):
             raise ValueError(
                 f"num_envs={num_envs}: physx_cpu simulates one env per process (batch CPU envs "

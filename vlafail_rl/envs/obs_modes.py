@@ -29,7 +29,7 @@ _MANISKILL = {"state": "state", "rgb": "rgb", "rgb+state": "rgb+state_dict"}
 def validate_obs_mode(obs_mode: str, where: str = "obs_mode") -> str:
     """``obs_mode`` if it is one of :data:`OBS_MODES`; else a ValueError quoting it."""
     if obs_mode not in OBS_MODES:
-        raise ValueError(f"{where} must be one of {OBS_MODES}, got {obs_mode!r}")
+        raise ValueError(f"{where} must be one of {', '.join(OBS_MODES)}; got {obs_mode!r}")
     return obs_mode
 
 

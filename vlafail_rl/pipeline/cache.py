@@ -44,7 +44,7 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from vlafail_rl._io import atomic_write_text, check_output_dir, read_json
+from vlafail_rl._io import atomic_write_text, check_output_dir, file_digest, read_json
 
 __all__ = [
     "STAGE_FILE",
@@ -115,15 +115,6 @@ def digest(value: Any) -> str:
     """A stable digest of JSON-able inputs (paths and other objects by their ``str``)."""
     text = json.dumps(value, sort_keys=True, default=str, allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def file_digest(path: str | Path) -> str:
-    """sha256 (first 16 hex digits) of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()[:16]
 
 
 UNHASHED_FOLDERS = ("wandb",)

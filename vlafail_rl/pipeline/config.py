@@ -315,13 +315,11 @@ class PipelineConfig:
 
     def __post_init__(self) -> None:
         self.run_dir = Path(self.run_dir)
-        from vlafail_rl.data.config import OBS_MODES, _check_image_size, check_protocol
+        from vlafail_rl.data.config import _check_image_size, check_protocol
+        from vlafail_rl.envs.obs_modes import validate_obs_mode
 
         check_protocol(self.protocol)
-        if self.obs_mode not in OBS_MODES:
-            raise ValueError(
-                f"obs_mode must be one of {', '.join(OBS_MODES)}; got {self.obs_mode!r}"
-            )
+        validate_obs_mode(self.obs_mode)
         _check_image_size(self.image_size)
         if self.obs_mode == "rgb+state" and self.ckpt_root is None:
             raise ValueError(

@@ -150,6 +150,7 @@ def prepare_policies(
     Raises:
         ValueError: when a stage in ``out`` was made with other settings.
     """
+    from vlafail_rl._io import file_digest
     from vlafail_rl.data.demos import load_dataset
     from vlafail_rl.data.lerobot_dataset import demos_to_lerobot
     from vlafail_rl.envs.instructions import instructions_of
@@ -164,7 +165,7 @@ def prepare_policies(
     data_settings = {
         "demo_root": str(demo_root.resolve()),
         "tasks": list(tasks),
-        "demos": {t: _digest(demo_root / t / "dataset.json") for t in tasks},
+        "demos": {t: file_digest(demo_root / t / "dataset.json") for t in tasks},
     }
     dataset = out / "dataset"
     if not _reuse(dataset, dataset / "meta" / "info.json", data_settings):
@@ -226,14 +227,6 @@ def prepare_policies(
 
 STAGE_RECORD = "vlafail_stage.json"
 """Written in each stage folder of :func:`prepare_policies`: the settings it was made with."""
-
-
-def _digest(path: Path) -> str:
-    """sha256 (16 hex digits) of a file, as the pipeline keys a demo dataset
-    (``vlafail_rl.pipeline.cache.file_digest``, a layer above training)."""
-    import hashlib
-
-    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
 def _reuse(stage: Path, done: Path, settings: dict) -> bool:
