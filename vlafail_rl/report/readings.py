@@ -97,8 +97,8 @@ def protocol_tables(docs: Sequence[Mapping[str, Any]]) -> list[Table]:
 
 
 def time_warnings(docs: Sequence[Mapping[str, Any]]) -> list[str]:
-    """A sentence per (task, protocol, reading, metric) where the Time control comes within
-    the 95% CI of the best detector (with one seed: matches or beats it)."""
+    """A sentence per (task, protocol, reading, metric) where the Time control beats the best
+    detector or comes within its 95% CI (with one seed: matches or beats it)."""
     lines = []
     for doc in docs:
         for protocol in doc.get("protocols", []):
@@ -125,13 +125,17 @@ def time_warnings(docs: Sequence[Mapping[str, Any]]) -> list[str]:
                     t = _num(time[metric]["mean"])
                     close = t >= mean - hw if higher else t <= mean + hw
                     if close:
-                        how = (
-                            f"matches or beats the best detector ({_title(best)}, {mean:.3f}; "
-                            "one seed, no CI)"
-                            if no_ci
-                            else f"is within the 95% CI of the best detector ({_title(best)}, "
-                            f"{mean:.3f} ± {hw:.3f})"
-                        )
+                        beats = t > mean if higher else t < mean
+                        if no_ci:
+                            how = (
+                                f"matches or beats the best detector ({_title(best)}, "
+                                f"{mean:.3f}; one seed, no CI)"
+                            )
+                        else:
+                            where = "beats" if beats else "is within the 95% CI of"
+                            how = (
+                                f"{where} the best detector ({_title(best)}, {mean:.3f} ± {hw:.3f})"
+                            )
                         lines.append(
                             f"Warning ({doc['task']}, {protocol}, {reading}): the Time control's "
                             f"{metric.upper()} {t:.3f} {how}: under this reading "
