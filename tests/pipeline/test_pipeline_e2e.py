@@ -306,6 +306,22 @@ def test_copied_run_folder_recomputes_nothing_and_reads_only_the_copy(first, tmp
     assert all(Path(s).exists() for s in paths)
 
 
+def test_a_report_written_by_other_code_is_rebuilt_and_nothing_else(first, tmp_path, monkeypatch):
+    """The report stage's key holds a digest of the report's code: after an edit of it (here
+    the digest is patched to stand in for one: editing the installed package is not an
+    option) the report is rebuilt from the cached results, and no other stage reruns."""
+    import vlafail_rl.pipeline.run as pipeline_run
+
+    cfg, _ = first
+    copy = tmp_path / "report-code"
+    shutil.copytree(cfg.run_dir, copy)
+    record = json.loads((copy / "report" / "stage.json").read_text())
+    assert record["inputs"]["code"] == pipeline_run.report_code_digest()
+    monkeypatch.setattr(pipeline_run, "report_code_digest", lambda: "0123456789abcdef")
+    again = run_pipeline(replace(cfg, run_dir=copy))
+    assert {n.split("/")[-1] for n, ev in again["events"] if ev == "ran"} == {"report"}
+
+
 def test_changed_sampling_reruns_only_the_stages_that_depend_on_it(first):
     cfg, _ = first
     result = run_pipeline(replace(cfg, baselines=replace(cfg.baselines, samples=3)))

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, json_dumps, read_json
-from vlafail_rl.pipeline.cache import StageCache, stage_hook, stage_result
+from vlafail_rl.pipeline.cache import StageCache, digest, stage_hook, stage_result
 from vlafail_rl.pipeline.config import PipelineConfig, preset_of
 from vlafail_rl.pipeline.stages import run_task
 from vlafail_rl.pipeline.timing import stage_seconds, stage_times_section
@@ -119,6 +119,17 @@ def _write_sync(run_dir: Path, sync: str | None) -> None:
         logger.info("W&B (offline): %s", sync)
 
 
+def report_code_digest() -> str:
+    """A digest of the code that writes the report (``vlafail_rl/report`` and the stage-times
+    section): part of the report stage's key, so a report written by other code is rebuilt
+    (from the cached results; it takes seconds) instead of reused."""
+    from vlafail_rl._io import file_digest
+
+    here = Path(__file__).resolve().parent
+    files = [*sorted((here.parent / "report").glob("*.py")), here / "timing.py"]
+    return digest({f.name: file_digest(f) for f in files})
+
+
 def _stages(cfg: PipelineConfig) -> tuple[list[dict[str, Any]], dict[str, Any], list]:
     """Every task's stages, then the report stage: (per-task results, report, events)."""
     runs = []
@@ -136,6 +147,7 @@ def _stages(cfg: PipelineConfig) -> tuple[list[dict[str, Any]], dict[str, Any], 
         "alpha": cfg.calibration.cp_alpha,
         "overhead": overhead.read_text() if overhead.is_file() else None,
         "stage_seconds": {t: stage_seconds(cfg.run_dir / t) for t in cfg.tasks},
+        "code": report_code_digest(),
     }
 
     def make(d: Path) -> dict[str, Any]:
