@@ -264,8 +264,11 @@ def test_fit_llmd_under_another_seed_hands_each_batch_noise_per_query():
     obs = torch.randn(7, OBS)
     stats = fit_llmd(p, obs, "fp", batch_size=4, noise_seed=p.noise_seed + 1)
     assert shapes == [(4, H, D), (3, H, D)] and stats.noise_seed == p.noise_seed + 1
-    noise = noise_from_seed(p, p.noise_seed + 1).expand(7, H, D)
-    by_hand = LLMDStatistics.fit([own(TensorDict({"observation": obs}, [7]), noise)])
+    noise = noise_from_seed(p, p.noise_seed + 1)
+    by_hand = LLMDStatistics.fit(  # the same two batches (the sums' order is the fit's)
+        own(TensorDict({"observation": obs[a:b]}, [b - a]), noise.expand(b - a, H, D))
+        for a, b in ((0, 4), (4, 7))
+    )
     batch = _batch()
     torch.testing.assert_close(stats.score(own(batch)), by_hand.score(own(batch)))
     shapes.clear()
