@@ -18,7 +18,14 @@ import re
 from pathlib import Path
 from typing import Any
 
-from vlafail_rl._io import OutputLock, atomic_write_text, check_output_dir, json_dumps, read_json
+from vlafail_rl._io import (
+    OutputLock,
+    atomic_write_text,
+    check_output_dir,
+    file_digest,
+    json_dumps,
+    read_json,
+)
 from vlafail_rl.pipeline.cache import StageCache, digest, stage_hook, stage_result
 from vlafail_rl.pipeline.config import PipelineConfig, preset_of
 from vlafail_rl.pipeline.stages import run_task
@@ -123,8 +130,6 @@ def report_code_digest() -> str:
     """A digest of the code that writes the report (``vlafail_rl/report`` and the stage-times
     section): part of the report stage's key, so a report written by other code is rebuilt
     (from the cached results; it takes seconds) instead of reused."""
-    from vlafail_rl._io import file_digest
-
     here = Path(__file__).resolve().parent
     files = [*sorted((here.parent / "report").glob("*.py")), here / "timing.py"]
     return digest({f.name: file_digest(f) for f in files})
