@@ -289,6 +289,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         msg = err.args[0] if isinstance(err, KeyError) and err.args else err
         print(f"vlafail: error: {msg} (run with --debug for the traceback)", file=sys.stderr)
         return 2
+    except Exception:
+        # a native call the signal interrupted can fail with another error (pybind11 reports
+        # an argument conversion cut short by the pending KeyboardInterrupt as a TypeError)
+        if _INTERRUPTED and not debug:
+            print(_interrupted_message(cmd), file=sys.stderr)
+            return 130
+        raise
     finally:
         signal.signal(signal.SIGINT, previous)
     return 0
