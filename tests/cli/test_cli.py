@@ -169,3 +169,29 @@ def test_evaluate_refuses_a_file_over_its_size_bound_naming_it(tmp_path, capsys)
     assert f"{junk} is 3 MB, more than --max-mb 1" in capsys.readouterr().err
     assert main(["evaluate", "--scores", str(junk)]) == 2  # under the bound: refused at once
     assert f"{junk} is not a JSON object" in capsys.readouterr().err
+
+
+def test_an_error_raised_after_ctrl_c_is_reported_as_the_interrupt(monkeypatch, capsys):
+    """A native call that SIGINT cuts short can fail with another error (pybind11 raises a
+    TypeError for the argument conversion it interrupted, seen in ManiSkill's IK): a real
+    SIGINT is sent, the runner swallows the KeyboardInterrupt as that call does and raises the
+    TypeError; the user still gets the one-line interrupt message and exit 130."""
+    import os
+    import signal
+
+    import vlafail_rl.cli.main as cli_main
+
+    def interrupted_native_call(cmd: object) -> None:
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+        except KeyboardInterrupt:
+            pass
+        raise TypeError("compute_inverse_kinematics(): incompatible function arguments")
+
+    monkeypatch.setattr(
+        cli_main, "_RUNNERS", dict.fromkeys(cli_main._RUNNERS, interrupted_native_call)
+    )
+    code = main(["suites"])
+    err = capsys.readouterr().err
+    assert code == 130, err
+    assert "Traceback" not in err and "TypeError" not in err
